@@ -1,0 +1,49 @@
+# One entry point for set-up, tests and the demo. Every target installs what a fresh machine lacks.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+DEMO_OUT ?= demo-out
+
+.PHONY: install system-deps test lint demo bench clean
+
+# Debian packages: libusb for `import open3d`, chromium (+driver) for the report's browser test.
+system-deps:
+	@need=""; \
+	for p in libusb-1.0-0 chromium chromium-driver; do \
+	  dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; \
+	done; \
+	if [ -n "$$need" ]; then \
+	  echo "installing Debian packages:$$need"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$need; \
+	fi
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+# torch is pinned first so nothing pulls a CUDA build; no torchvision.
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: system-deps $(STAMP)
+
+test: install
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q tests
+
+lint: install
+	$(VENV)/bin/ruff check .
+
+demo: install
+	bash tools/demo.sh $(DEMO_OUT)
+
+bench: install
+	$(PY) tools/bench/run_all.py
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT)

@@ -1,0 +1,1 @@
+"""Arrow schemas and typed records: the one source of truth for every column."""

@@ -1,0 +1,145 @@
+"""The record: one row per (item, task). Every stage, writer, scorer and exporter imports this."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pyarrow as pa
+
+from schemas.manifest import MANIFEST_SCHEMA
+from schemas.status import Status
+
+STAGES = ("detect", "ground", "segment", "grasp")
+
+BOX = pa.list_(pa.float32(), 4)  # x0, y0, x1, y1 in original image pixels
+
+DETECTION_STRUCT = pa.struct(
+    [pa.field("label", pa.string()), pa.field("score", pa.float32()), pa.field("box", BOX)]
+)
+
+# COCO RLE: size = [height, width]; counts = the compressed string pycocotools writes.
+RLE_STRUCT = pa.struct([pa.field("size", pa.list_(pa.int32(), 2)), pa.field("counts", pa.string())])
+
+# The paper's top-down pick: position in the world frame (m), gripper along world -z, wrist yaw (rad).
+PICK_STRUCT = pa.struct(
+    [
+        pa.field("x", pa.float32()),
+        pa.field("y", pa.float32()),
+        pa.field("z", pa.float32()),
+        pa.field("yaw", pa.float32()),
+    ]
+)
+
+# One parallel-jaw grasp. Pose in the OpenCV camera frame with GraspNet's axis convention:
+# rotation columns x = approach, y = closing direction, z = finger height; metres.
+GRASP_STRUCT = pa.struct(
+    [
+        pa.field("score", pa.float32()),
+        pa.field("width", pa.float32()),  # jaw opening at the contacts (m)
+        pa.field("height", pa.float32()),  # finger height (m)
+        pa.field("depth", pa.float32()),  # grasp depth along the approach (m)
+        pa.field("rotation", pa.list_(pa.float32(), 9)),  # row-major 3x3
+        pa.field("translation", pa.list_(pa.float32(), 3)),  # grasp centre (m, camera frame)
+        pa.field("contact_points", pa.list_(pa.float32(), 6)),  # two 3-D contacts (m, camera frame)
+        pa.field("center_px", pa.list_(pa.float32(), 2)),  # u, v
+        pa.field("angle", pa.float32()),  # grasp axis angle in the image (rad)
+        pa.field("width_px", pa.float32()),
+        pa.field("min_friction", pa.float32()),  # smallest mu at which the grasp is force-closure
+        pa.field("pick", PICK_STRUCT),
+    ]
+)
+
+STAGE_MS_STRUCT = pa.struct([pa.field(s, pa.float64()) for s in STAGES])
+BACKENDS_STRUCT = pa.struct(
+    [pa.field(n, pa.string()) for n in ("detector", "segmenter", "grounding", "grasp")]
+)
+
+_M = {f.name: f for f in MANIFEST_SCHEMA}
+
+RECORD_SCHEMA = pa.schema(
+    [
+        pa.field("item_id", pa.string(), nullable=False),
+        pa.field("task", pa.string(), nullable=False),
+        _M["source"],
+        _M["split"],
+        _M["rgb_path"],
+        _M["depth_path"],
+        _M["label_path"],
+        _M["intrinsics"],
+        _M["objects"],
+        pa.field("image_width", pa.int32()),
+        pa.field("image_height", pa.int32()),
+        pa.field("detections", pa.list_(DETECTION_STRUCT)),
+        pa.field("object_candidates", pa.list_(pa.string())),  # objects the grounder says can do the task
+        pa.field("object_label", pa.string()),
+        pa.field("object_score", pa.float32()),
+        pa.field("object_box", BOX),
+        pa.field("object_reason", pa.string()),
+        pa.field("part", pa.string()),  # the part name that segmented
+        pa.field("part_reason", pa.string()),  # the reason given for `part`
+        pa.field("parts_tried", pa.list_(pa.string())),  # in order; the last is `part` on success
+        pa.field("part_reasons", pa.list_(pa.string())),  # one per name tried
+        pa.field("part_round", pa.int16()),  # re-prompt round that succeeded (0 = first answer), -1 none
+        pa.field("mask", RLE_STRUCT),
+        pa.field("mask_score", pa.float32()),
+        pa.field("grasps", pa.list_(GRASP_STRUCT)),
+        pa.field("grasp_frame", pa.string()),  # world frame of the picks: extrinsics | table_plane | camera
+        pa.field("world_from_camera", pa.list_(pa.float64(), 16)),  # row-major 4x4, or null
+        pa.field("status", pa.string(), nullable=False),
+        pa.field("error", pa.string()),
+        pa.field("llm_raw", pa.string()),  # the raw LLM answer, kept when it could not be parsed
+        pa.field("grounding_source", pa.string()),  # e.g. "table:builtin (hand-written)", "openai:gpt-4o"
+        pa.field("prompt_keys", pa.list_(pa.string())),  # prompt-store keys of every LLM answer used
+        pa.field("stage_ms", STAGE_MS_STRUCT),
+        pa.field("backends", BACKENDS_STRUCT),
+        pa.field("backend_info", pa.string()),  # JSON: checkpoint paths/revisions, thresholds
+    ]
+)
+
+RECORD_DOCS = {
+    "item_id": "the manifest row's id",
+    "task": "the affordance labelled",
+    "source, split, rgb_path, depth_path, label_path, intrinsics, objects": "copied from the manifest",
+    "image_width, image_height": "size of the RGB image",
+    "detections": "every detection kept: label, score, box [x0,y0,x1,y1] (pixels)",
+    "object_candidates": "objects the grounder said can do the task",
+    "object_label, object_score, object_box, object_reason": "the chosen object and why",
+    "part, part_reason": "the part name that segmented and the reason given for it",
+    "parts_tried, part_reasons": "every part name tried, in order, with its reason",
+    "part_round": "re-prompt round that gave the mask (0 = the first answer), -1 when none did",
+    "mask": "COCO RLE {size: [h, w], counts}: pycocotools.mask.decode reads it",
+    "mask_score": "the segmenter's confidence for the mask",
+    "grasps": "parallel-jaw grasps on the part (see docs/grasps.md)",
+    "grasp_frame, world_from_camera": "the world frame of the top-down picks and how it was found",
+    "status, error": "ok, no_object, no_part, no_grasp, llm_unparsed, llm_error, bad_input, error; error text",
+    "llm_raw": "raw LLM answer when it could not be parsed",
+    "grounding_source": "which grounder decided (a hand-written table is marked as such)",
+    "prompt_keys": "prompt-store keys of the LLM answers used",
+    "stage_ms": "milliseconds spent per stage on this record",
+    "backends, backend_info": "backend spec strings; JSON with checkpoints, revisions and thresholds",
+}
+
+
+def new_record(item: dict[str, Any], task: str) -> dict[str, Any]:
+    """A pending record for one (item, task), with the manifest's columns copied in."""
+    rec: dict[str, Any] = {name: None for name in RECORD_SCHEMA.names}
+    for name in RECORD_SCHEMA.names:
+        if name in item:
+            rec[name] = item[name]
+    rec.update(
+        task=task,
+        status=Status.PENDING.value,
+        detections=[],
+        parts_tried=[],
+        part_reasons=[],
+        part_round=-1,
+        grasps=[],
+        prompt_keys=[],
+        stage_ms={s: 0.0 for s in STAGES},
+    )
+    return rec
+
+
+def records_table(rows: list[dict[str, Any]]) -> pa.Table:
+    """Rows to an Arrow table with the record schema (raises on a wrong type, naming the column)."""
+    return pa.Table.from_pylist(rows, schema=RECORD_SCHEMA)

@@ -1,0 +1,20 @@
+"""Record statuses. `ok` is the only success; the run's exit code is 1 when any other appears."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class Status(StrEnum):
+    PENDING = "pending"  # still flowing through the stages; never written
+    OK = "ok"
+    NO_OBJECT = "no_object"  # no detection, or the grounder chose none of the detected objects
+    NO_PART = "no_part"  # every part name tried gave no mask
+    NO_GRASP = "no_grasp"  # a mask, but no grasp could be proposed on it
+    LLM_UNPARSED = "llm_unparsed"  # the LLM's answer could not be parsed, even after a follow-up
+    LLM_ERROR = "llm_error"  # the LLM server failed past the retry budget
+    BAD_INPUT = "bad_input"  # an input file is missing, corrupt or inconsistent
+    ERROR = "error"  # a bug or an unexpected failure inside a stage
+
+
+TERMINAL_FAILURES = frozenset(s for s in Status if s not in (Status.PENDING, Status.OK))

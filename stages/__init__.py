@@ -1,0 +1,1 @@
+"""Pipeline stages: plain Python classes (construct, setup(), __call__(batch) -> batch). No Ray here."""

@@ -1,0 +1,81 @@
+"""The stage protocol: construct (cheap), setup() (load models, once per worker), __call__(batch).
+
+A batch is a list of record dicts (schemas.record.RECORD_SCHEMA columns). A stage only touches rows
+that are still `pending`; a row that fails gets its status and error and the batch goes on.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+from schemas.status import Status
+from stages.errors import ItemError
+
+Row = dict[str, Any]
+Batch = list[Row]
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What one worker of a stage needs; the pipeline turns this into an actor pool."""
+
+    num_cpus: float = 0.25
+    num_gpus: float = 0.0
+    batch_size: int = 16
+
+
+def fail(row: Row, exc: BaseException) -> None:
+    """Mark a row failed from an exception (ItemError keeps its status; anything else is `error`)."""
+    if isinstance(exc, ItemError):
+        row["status"] = exc.status.value
+        row["error"] = str(exc)
+    else:
+        tb = traceback.extract_tb(exc.__traceback__)
+        where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
+        row["status"] = Status.ERROR.value
+        row["error"] = f"{type(exc).__name__}: {exc}{where}"
+
+
+class Stage:
+    """Base class. Subclasses implement `process(rows)` on pending rows (in place or returning rows).
+
+    If `process` raises on a batch, each row is retried alone so that one bad item only fails itself.
+    """
+
+    name: str = "stage"
+    resources: Resources = Resources()
+
+    def setup(self) -> None:
+        """Load models and open files; called once per worker before the first batch."""
+
+    def process(self, rows: Batch) -> Batch | None:
+        raise NotImplementedError
+
+    def __call__(self, batch: Batch) -> Batch:
+        pending = [r for r in batch if r["status"] == Status.PENDING.value]
+        if pending:
+            start = time.perf_counter()
+            self._process_isolated(pending)
+            per_row = (time.perf_counter() - start) * 1000.0 / len(pending)
+            for r in pending:
+                ms = dict(r.get("stage_ms") or {})
+                ms[self.name] = ms.get(self.name, 0.0) + per_row
+                r["stage_ms"] = ms
+        return batch
+
+    def _process_isolated(self, rows: Batch) -> None:
+        try:
+            self.process(rows)
+            return
+        except Exception as exc:  # noqa: BLE001 - a batch failure is narrowed to its rows below
+            if len(rows) == 1:
+                fail(rows[0], exc)
+                return
+        for row in rows:
+            try:
+                self.process([row])
+            except Exception as exc:  # noqa: BLE001 - one row's failure becomes its record status
+                fail(row, exc)

@@ -1,0 +1,1 @@
+"""Object detection: the detector backends and the detect stage."""

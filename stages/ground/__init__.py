@@ -1,0 +1,1 @@
+"""Affordance grounding: which object can do the task, and which part of it. The only LLM user."""

@@ -1,0 +1,54 @@
+"""A small registry per stage kind: a spec string `name[:argument]` picks and builds a backend."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
+
+from stages.errors import SpecError
+
+T = TypeVar("T")
+
+
+def split_spec(spec: str) -> tuple[str, str]:
+    """`owlv2:google/owlv2-base` -> ("owlv2", "google/owlv2-base"); `gt` -> ("gt", "")."""
+    name, _, arg = spec.strip().partition(":")
+    if not name:
+        raise SpecError(f"empty backend spec {spec!r}")
+    return name, arg
+
+
+class Registry(Generic[T]):
+    """Maps a backend name to a factory `(argument, **options) -> backend`.
+
+    Backends register lazily by module path so that importing the registry never imports torch or
+    transformers; the module is imported when a spec names it.
+    """
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self._factories: dict[str, Callable[..., T]] = {}
+        self._lazy: dict[str, str] = {}
+
+    def register(self, name: str) -> Callable[[Callable[..., T]], Callable[..., T]]:
+        def deco(factory: Callable[..., T]) -> Callable[..., T]:
+            self._factories[name] = factory
+            return factory
+
+        return deco
+
+    def register_lazy(self, name: str, module: str) -> None:
+        """`module` registers `name` when imported."""
+        self._lazy[name] = module
+
+    def names(self) -> list[str]:
+        return sorted(set(self._factories) | set(self._lazy))
+
+    def create(self, spec: str, **options: Any) -> T:
+        name, arg = split_spec(spec)
+        if name not in self._factories and name in self._lazy:
+            importlib.import_module(self._lazy[name])
+        if name not in self._factories:
+            raise SpecError(f"unknown {self.kind} backend {name!r} in spec {spec!r}; known: {', '.join(self.names())}")
+        return self._factories[name](arg, **options)

@@ -1,0 +1,1 @@
+"""Part segmentation: the segmenter backends and the segment stage."""

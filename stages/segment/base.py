@@ -1,0 +1,63 @@
+"""The segmenter protocol: a part mask for "<object> <part>" inside the object's box, or no mask."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from stages.base import Resources, Row
+from stages.registry import Registry
+
+
+def part_phrase(object_name: str, part_name: str) -> str:
+    """How VLPart turns a custom name into text: "mug:handle" -> "a mug handle"."""
+    return "a " + f"{object_name} {part_name}".replace(":", " ").strip()
+
+
+@dataclass
+class PartRequest:
+    image: np.ndarray  # HxWx3 uint8 RGB
+    object_name: str
+    part_name: str
+    object_box: tuple[float, float, float, float]  # x0, y0, x1, y1 (pixels)
+    task: str
+    row: Row
+
+
+@dataclass
+class PartMask:
+    mask: np.ndarray  # HxW bool, clipped to the object's box
+    score: float
+
+
+def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
+    """Zero the mask outside the (rounded-out) box."""
+    h, w = mask.shape
+    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    out = np.zeros_like(mask, dtype=bool)
+    out[y0:y1, x0:x1] = mask[y0:y1, x0:x1]
+    return out
+
+
+class Segmenter(Protocol):
+    spec: str
+    resources: Resources
+
+    def setup(self) -> None: ...
+
+    def segment(self, requests: list[PartRequest]) -> list[PartMask | None]:
+        """None (or an empty mask) means "no mask": the re-prompt loop then asks for another name."""
+        ...
+
+    def info(self) -> dict[str, Any]: ...
+
+
+SEGMENTERS: Registry[Segmenter] = Registry("segmenter")
+SEGMENTERS.register_lazy("gt", "stages.segment.gt")
+SEGMENTERS.register_lazy("sam", "stages.segment.sam")
+SEGMENTERS.register_lazy("clipseg", "stages.segment.clipseg")
+SEGMENTERS.register_lazy("sam3", "stages.segment.sam3")
+SEGMENTERS.register_lazy("vlpart", "stages.segment.vlpart")

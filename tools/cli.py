@@ -13,9 +13,6 @@ app = typer.Typer(
 )
 
 # Sub-commands (one line each; keep this list sorted by name).
-from tools.synth.cli import app as synth_app  # noqa: E402
-
-app.add_typer(synth_app, name="synth")
 
 
 def main() -> None:

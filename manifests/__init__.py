@@ -1,0 +1,1 @@
+"""Manifest builders: dataset roots and files -> one Parquet row per work item."""

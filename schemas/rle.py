@@ -16,14 +16,16 @@ def encode_mask(mask: np.ndarray) -> dict[str, Any]:
     return {"size": [int(rle["size"][0]), int(rle["size"][1])], "counts": rle["counts"].decode("ascii")}
 
 
+def to_coco(rle: dict[str, Any]) -> dict[str, Any]:
+    """Our record form (counts as str) to the form pycocotools' C API takes (counts as bytes)."""
+    counts = rle["counts"]
+    return {"size": list(rle["size"]), "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
+
+
 def decode_mask(rle: dict[str, Any]) -> np.ndarray:
     """{"size", "counts"} back to a HxW boolean mask."""
-    counts = rle["counts"]
-    coco = {"size": list(rle["size"]), "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
-    return mask_utils.decode(coco).astype(bool)
+    return mask_utils.decode(to_coco(rle)).astype(bool)
 
 
 def mask_area(rle: dict[str, Any]) -> int:
-    counts = rle["counts"]
-    coco = {"size": list(rle["size"]), "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
-    return int(mask_utils.area(coco))
+    return int(mask_utils.area(to_coco(rle)))

@@ -1,0 +1,157 @@
+"""Reading and writing manifests. Parquet, CSV and JSONL with the documented columns are all accepted."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from manifests.errors import ManifestError
+from schemas.manifest import MANIFEST_SCHEMA, REQUIRED_COLUMNS
+
+_LIST_COLUMNS = ("objects", "tasks", "intrinsics")
+
+
+def _split_list(value: Any, path: Path, line: int, column: str) -> Any:
+    """CSV cells hold lists as JSON (`["grasp","cut"]`) or as `a;b;c` / `a,b,c` text."""
+    if value is None or isinstance(value, list):
+        return value
+    text = str(value).strip()
+    if not text:
+        return None
+    if text.startswith("["):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ManifestError(f"{path}:{line}: column {column!r}: bad JSON list {text!r}") from exc
+    sep = ";" if ";" in text else ","
+    return [x.strip() for x in text.split(sep) if x.strip()]
+
+
+def _rows_from_text(path: Path) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    if path.suffix.lower() in (".jsonl", ".ndjson"):
+        for n, line in enumerate(path.read_text().splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise ManifestError(f"{path}:{n}: not a JSON object: {exc.msg}") from exc
+            if not isinstance(obj, dict):
+                raise ManifestError(f"{path}:{n}: expected a JSON object, got {type(obj).__name__}")
+            obj["__line__"] = n
+            rows.append(obj)
+    else:
+        import csv
+
+        with path.open(newline="") as fh:
+            for n, rec in enumerate(csv.DictReader(fh), start=2):
+                rec = {k: (v if v != "" else None) for k, v in rec.items()}
+                rec["__line__"] = n
+                rows.append(rec)
+    return rows
+
+
+def _coerce(rows: list[dict[str, Any]], path: Path) -> pa.Table:
+    names = set(MANIFEST_SCHEMA.names)
+    out = []
+    for row in rows:
+        line = row.pop("__line__")
+        unknown = set(row) - names
+        if unknown:
+            raise ManifestError(f"{path}:{line}: unknown column(s) {sorted(unknown)}; known: {MANIFEST_SCHEMA.names}")
+        for col in _LIST_COLUMNS:
+            if col in row:
+                row[col] = _split_list(row[col], path, line, col)
+        if row.get("intrinsics") is not None:
+            try:
+                row["intrinsics"] = [float(v) for v in row["intrinsics"]]
+            except (TypeError, ValueError) as exc:
+                raise ManifestError(f"{path}:{line}: column 'intrinsics' must be 4 numbers") from exc
+            if len(row["intrinsics"]) != 4:
+                raise ManifestError(f"{path}:{line}: column 'intrinsics' must be 4 numbers fx,fy,cx,cy")
+        out.append({n: row.get(n) for n in MANIFEST_SCHEMA.names})
+    try:
+        return pa.Table.from_pylist(out, schema=MANIFEST_SCHEMA)
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        raise ManifestError(f"{path}: {exc}") from exc
+
+
+def validate(table: pa.Table, path: Path | str) -> pa.Table:
+    """Cast to the manifest schema; check required columns, empty tasks and duplicate item ids."""
+    missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
+    if missing:
+        raise ManifestError(f"{path}: missing required column(s) {missing}")
+    unknown = [c for c in table.column_names if c not in MANIFEST_SCHEMA.names]
+    if unknown:
+        raise ManifestError(f"{path}: unknown column(s) {unknown}; known: {MANIFEST_SCHEMA.names}")
+    for name in MANIFEST_SCHEMA.names:
+        if name not in table.column_names:
+            table = table.append_column(name, pa.nulls(len(table), MANIFEST_SCHEMA.field(name).type))
+    try:
+        table = table.select(MANIFEST_SCHEMA.names).cast(MANIFEST_SCHEMA)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
+        raise ManifestError(f"{path}: columns do not match the manifest schema: {exc}") from exc
+    ids = table.column("item_id").to_pylist()
+    for row, (item_id, rgb, tasks) in enumerate(
+        zip(ids, table.column("rgb_path").to_pylist(), table.column("tasks").to_pylist(), strict=True), start=1
+    ):
+        if not item_id:
+            raise ManifestError(f"{path}: row {row}: empty item_id")
+        if not rgb:
+            raise ManifestError(f"{path}: row {row} ({item_id}): empty rgb_path")
+        if not tasks:
+            raise ManifestError(f"{path}: row {row} ({item_id}): no tasks")
+    dupes = [i for i, c in Counter(ids).items() if c > 1]
+    if dupes:
+        first = dupes[0]
+        rows = [n for n, i in enumerate(ids, start=1) if i == first]
+        raise ManifestError(
+            f"{path}: {len(dupes)} duplicate item_id(s), e.g. {first!r} at rows {rows[:5]}"
+        )
+    return table
+
+
+def read_manifest(path: str | Path) -> pa.Table:
+    """A manifest from Parquet, CSV or JSONL; relative paths in it are resolved against its folder."""
+    p = Path(path)
+    if not p.is_file():
+        raise ManifestError(f"manifest not found: {p}")
+    suffix = p.suffix.lower()
+    if suffix == ".parquet":
+        try:
+            table = pq.read_table(p)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+    elif suffix in (".csv", ".jsonl", ".ndjson"):
+        table = _coerce(_rows_from_text(p), p)
+    else:
+        raise ManifestError(f"{p}: unknown manifest format {suffix!r} (use .parquet, .csv or .jsonl)")
+    table = validate(table, p)
+    if len(table) == 0:
+        raise ManifestError(f"{p}: the manifest is empty")
+    return _resolve_paths(table, p.parent)
+
+
+def _resolve_paths(table: pa.Table, base: Path) -> pa.Table:
+    for col in ("rgb_path", "depth_path", "label_path"):
+        values = table.column(col).to_pylist()
+        resolved = [None if v is None else str((base / v) if not Path(v).is_absolute() else Path(v)) for v in values]
+        table = table.set_column(table.schema.get_field_index(col), col, pa.array(resolved, pa.string()))
+    return table
+
+
+def write_manifest(table: pa.Table, path: str | Path) -> Path:
+    """Validate and write a manifest atomically (Parquet)."""
+    p = Path(path)
+    table = validate(table, p)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(p)
+    return p

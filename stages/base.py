@@ -57,13 +57,16 @@ class Stage:
     def __call__(self, batch: Batch) -> Batch:
         pending = [r for r in batch if r["status"] == Status.PENDING.value]
         if pending:
+            for r in pending:
+                r["stage_ms"] = dict(r.get("stage_ms") or {})
+            before = [sum(r["stage_ms"].values()) for r in pending]
             start = time.perf_counter()
             self._process_isolated(pending)
             per_row = (time.perf_counter() - start) * 1000.0 / len(pending)
-            for r in pending:
-                ms = dict(r.get("stage_ms") or {})
-                ms[self.name] = ms.get(self.name, 0.0) + per_row
-                r["stage_ms"] = ms
+            for r, b in zip(pending, before, strict=True):
+                # Time a stage booked to another stage (e.g. part prompts during segmentation) is not its own.
+                moved = sum(r["stage_ms"].values()) - b
+                r["stage_ms"][self.name] = r["stage_ms"].get(self.name, 0.0) + max(per_row - moved, 0.0)
         return batch
 
     def _process_isolated(self, rows: Batch) -> None:

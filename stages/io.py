@@ -7,7 +7,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from schemas.vocab import UMD_AFFORDANCES
 from stages.errors import InputError
+
+_UMD_IDS = np.array([0, *UMD_AFFORDANCES], dtype=np.int64)
 
 
 def _exists(path: str | None, what: str) -> Path:
@@ -54,13 +57,17 @@ def load_label(path: str | None, shape: tuple[int, int] | None = None) -> np.nda
         label = np.asarray(data["gt_label"])
         if label.ndim != 2:
             raise InputError(f"label file {path}: gt_label has shape {label.shape}, expected HxW")
+        bad = np.setdiff1d(np.unique(label), _UMD_IDS)
+        if bad.size:
+            raise InputError(f"label file {path}: unknown label id(s) {bad.tolist()} (UMD ids are 0-7)")
         label = label.astype(np.uint8)
     else:
         label = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if label is None:
             raise InputError(f"label file is not a readable image: {path}")
     if shape is not None and label.shape != tuple(shape):
-        raise InputError(f"label {path} is {label.shape[1]}x{label.shape[0]}, the rgb is {shape[1]}x{shape[0]}")
+        h, w = label.shape
+        raise InputError(f"label {path} is {w}x{h}, the rgb is {shape[1]}x{shape[0]}")
     return label
 
 

@@ -1,0 +1,49 @@
+"""`gt`: the object's box from the union of the ground-truth label map; label from the manifest."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from stages.base import Resources
+from stages.detect.base import DETECTORS, Detections, DetectRequest
+from stages.errors import SpecError
+from stages.io import load_label
+
+
+class GroundTruthDetector:
+    resources = Resources(num_cpus=0.25, batch_size=32)
+    threshold = 0.0
+
+    def __init__(self, spec: str = "gt"):
+        self.spec = spec
+
+    def setup(self) -> None:
+        pass
+
+    def detect(self, requests: list[DetectRequest]) -> list[Detections]:
+        out = []
+        for req in requests:
+            h, w = req.image.shape[:2]
+            label = load_label(req.row.get("label_path"), (h, w))
+            ys, xs = np.nonzero(label > 0)
+            if len(xs) == 0 or not req.names:
+                out.append(Detections())
+                continue
+            box = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+            out.append(Detections([box], [1.0], [req.names[0]]))
+        return out
+
+    def info(self) -> dict[str, Any]:
+        return {"spec": self.spec, "source": "ground-truth label map"}
+
+
+@DETECTORS.register("gt")
+def make(arg: str, **options: Any) -> GroundTruthDetector:
+    options.pop("run_detector", None)
+    for key in ("threshold", "nms_iou", "batch_size", "device"):
+        options.pop(key, None)  # shared [detector] keys that mean nothing for ground truth
+    if options:
+        raise SpecError(f"[detector] unknown key {sorted(options)[0]!r} for the gt detector")
+    return GroundTruthDetector("gt" + (f":{arg}" if arg else ""))

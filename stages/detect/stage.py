@@ -1,0 +1,77 @@
+"""The detect stage: manifest items in, one pending record per (item, task) out, with detections."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+
+from schemas.record import new_record
+from schemas.status import Status
+from stages.base import Batch, Row, Stage, fail
+from stages.detect.base import Detector, DetectRequest
+from stages.errors import InputError, ItemError
+from stages.io import load_rgb
+
+
+class DetectStage(Stage):
+    name = "detect"
+
+    def __init__(self, detector: Detector, backends: dict[str, str], backend_info: dict, vocabulary=()):
+        self.detector = detector
+        self.resources = detector.resources
+        self.backends = backends
+        self.backend_info = backend_info
+        self.vocabulary = list(vocabulary)
+
+    def setup(self) -> None:
+        self.detector.setup()
+        self.backend_info = {**self.backend_info, "detector": self.detector.info()}
+        self._info_json = json.dumps(self.backend_info, sort_keys=True, default=str)
+
+    def expand(self, items: Batch) -> Batch:
+        """One pending record per (item, task)."""
+        records = []
+        for item in items:
+            for task in item.get("tasks") or []:
+                rec = new_record(item, task)
+                rec["backends"] = self.backends
+                rec["backend_info"] = self._info_json
+                records.append(rec)
+        return records
+
+    def __call__(self, batch: Batch) -> Batch:
+        return super().__call__(self.expand(batch))
+
+    def process(self, rows: Batch) -> None:
+        groups: dict[str, list[Row]] = defaultdict(list)
+        for r in rows:
+            groups[r["item_id"]].append(r)
+        requests, owners = [], []
+        for recs in groups.values():
+            first = recs[0]
+            try:
+                image = load_rgb(first["rgb_path"])
+                names = list(first.get("objects") or self.vocabulary)
+                if not names:
+                    raise InputError(
+                        f"item {first['item_id']}: no object names (manifest 'objects' or [detector] vocabulary)"
+                    )
+            except ItemError as exc:
+                for r in recs:
+                    fail(r, exc)
+                continue
+            for r in recs:
+                r["image_height"], r["image_width"] = int(image.shape[0]), int(image.shape[1])
+                r["objects"] = names
+            requests.append(DetectRequest(image=image, names=names, row=first))
+            owners.append(recs)
+        if not requests:
+            return
+        results = self.detector.detect(requests)
+        for recs, dets in zip(owners, results, strict=True):
+            rows_ = dets.to_rows()
+            for r in recs:
+                r["detections"] = rows_
+                if not rows_:
+                    r["status"] = Status.NO_OBJECT.value
+                    r["error"] = f"no detection of {r['objects']} above threshold {self.detector.threshold}"

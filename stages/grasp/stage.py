@@ -1,0 +1,46 @@
+"""The grasp stage: grasps on the part mask from depth, for the tasks that call for a grasp."""
+
+from __future__ import annotations
+
+from schemas.rle import decode_mask
+from schemas.status import Status
+from stages.base import Batch, Stage
+from stages.grasp.base import GraspPlanner, GraspRequest
+from stages.io import load_depth
+
+DEFAULT_GRASP_TASKS = ("grasp", "wrap-grasp", "hold", "pick_up", "lift", "carry")
+
+
+class GraspStage(Stage):
+    name = "grasp"
+
+    def __init__(self, planner: GraspPlanner, tasks: list[str] | tuple[str, ...] = DEFAULT_GRASP_TASKS):
+        self.planner = planner
+        self.resources = planner.resources
+        self.tasks = set(tasks)
+
+    def setup(self) -> None:
+        self.planner.setup()
+
+    def _wants(self, task: str) -> bool:
+        return "*" in self.tasks or task in self.tasks
+
+    def process(self, rows: Batch) -> None:
+        for row in rows:
+            if not self._wants(row["task"]) or row["mask"] is None:
+                continue
+            if not row.get("depth_path"):
+                row["status"], row["error"] = Status.NO_GRASP.value, "no depth image for this item"
+                continue
+            if not row.get("intrinsics"):
+                row["status"], row["error"] = Status.NO_GRASP.value, "no camera intrinsics for this item"
+                continue
+            mask = decode_mask(row["mask"])
+            depth = load_depth(row["depth_path"], mask.shape)
+            result = self.planner.plan(GraspRequest(depth, mask, tuple(row["intrinsics"]), row))
+            row["grasp_frame"] = result.frame
+            row["world_from_camera"] = result.world_from_camera
+            row["grasps"] = result.grasps
+            if not result.grasps:
+                row["status"] = Status.NO_GRASP.value
+                row["error"] = result.reason or "no grasp found on the part mask"

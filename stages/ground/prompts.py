@@ -1,0 +1,293 @@
+"""The paper's three grounding prompts (object, part, alternatives) and the parsing of their answers.
+
+The prompts keep the paper's structure: a question, then "Answer like the following:" and the labelled
+fields (`Objects:` / `Part:` / `Reason:`). Every prompt depends on names only. Object lists and tried names
+are de-duplicated and sorted so that the same question asked with the names in another order is the same
+prompt (and so the same prompt-store key). With structured output on, the same text is sent together with
+a JSON schema (`response_format`) and the answer is read as JSON.
+
+Bump TEMPLATE_VERSION whenever a prompt's wording, the schemas or the sampling defaults change: it is part
+of every prompt-store key, so old answers are not replayed for a new question.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from typing import Any, Literal
+
+TEMPLATE_VERSION = "oval-prompt/1"
+
+Kind = Literal["objects", "part", "alternatives"]
+Message = dict[str, str]
+
+_MAX_PART_WORDS = 6
+_NONE_WORDS = {"none", "no", "nothing", "n/a", "na", "no object", "no objects", "none of them", "neither", "null"}
+
+
+class ParseError(ValueError):
+    """The answer does not follow the requested format; the message says what is missing."""
+
+
+@dataclass(frozen=True)
+class Answer:
+    names: list[str]  # objects (a subset of those given) or part names, best first
+    reason: str
+
+
+def task_words(task: str) -> str:
+    """Dataset affordance ids as words: AGD20K `cut_with` -> "cut with"; UMD `wrap-grasp` stays."""
+    return " ".join(task.replace("_", " ").split())
+
+
+def canonical_names(names: list[str]) -> list[str]:
+    """Stripped, de-duplicated (case-insensitive), sorted: the order a prompt lists names in."""
+    seen: dict[str, str] = {}
+    for n in names:
+        n = " ".join(str(n).split())
+        if n and n.lower() not in seen:
+            seen[n.lower()] = n
+    return sorted(seen.values(), key=str.lower)
+
+
+def object_prompt(task: str, objects: list[str]) -> str:
+    """The paper's object prompt, verbatim apart from the filled-in task and objects."""
+    return (
+        f"Your task is to {task_words(task)}. Which of these objects can do this task: "
+        f"{', '.join(canonical_names(objects))}\n"
+        "Answer like the following:\n\nObjects:\nReason:"
+    )
+
+
+def part_prompt(task: str, object_name: str) -> str:
+    """The part prompt, of the object prompt's structure."""
+    return (
+        f"Your task is to {task_words(task)} with a {object_name}. "
+        f"Which part of the {object_name} can do this task?\n"
+        "Answer like the following:\n\nPart:\nReason:"
+    )
+
+
+def alternatives_prompt(task: str, object_name: str, tried: list[str]) -> str:
+    """The re-prompt: other names for the part, when segmentation found none of the names tried."""
+    names = ", ".join(canonical_names(tried))
+    return (
+        f"Your task is to {task_words(task)} with a {object_name}. "
+        f"No part of the {object_name} could be found under these names: {names}. "
+        f"What other names can the part of the {object_name} that can do this task have? "
+        "Give names that are not in that list, separated by commas.\n"
+        "Answer like the following:\n\nPart:\nReason:"
+    )
+
+
+FIELD = {"objects": "Objects", "part": "Part", "alternatives": "Part"}
+
+
+def corrective_prompt(kind: Kind, structured: bool) -> str:
+    """The one follow-up sent after an answer that could not be read."""
+    if structured:
+        return "I could not read that answer. Reply again with only the JSON object the schema asks for."
+    return (
+        "I could not read that answer. Reply again in exactly this format and nothing else:\n\n"
+        f"{FIELD[kind]}:\nReason:"
+    )
+
+
+def messages_for(prompt: str) -> list[Message]:
+    """The paper sends the prompt alone: one user message, no system prompt."""
+    return [{"role": "user", "content": prompt}]
+
+
+# ---- structured output -------------------------------------------------------------------------------
+
+_SCHEMAS: dict[str, dict[str, Any]] = {
+    "objects": {
+        "type": "object",
+        "properties": {"objects": {"type": "array", "items": {"type": "string"}}, "reason": {"type": "string"}},
+        "required": ["objects", "reason"],
+        "additionalProperties": False,
+    },
+    "part": {
+        "type": "object",
+        "properties": {"part": {"type": "string"}, "reason": {"type": "string"}},
+        "required": ["part", "reason"],
+        "additionalProperties": False,
+    },
+    "alternatives": {
+        "type": "object",
+        "properties": {"parts": {"type": "array", "items": {"type": "string"}}, "reason": {"type": "string"}},
+        "required": ["parts", "reason"],
+        "additionalProperties": False,
+    },
+}
+
+
+def response_format(kind: Kind) -> dict[str, Any]:
+    """OpenAI-style `response_format` (also understood by vLLM and Ollama >= 0.5)."""
+    return {
+        "type": "json_schema",
+        "json_schema": {"name": f"oval_{kind}_answer", "strict": True, "schema": _SCHEMAS[kind]},
+    }
+
+
+# ---- parsing -----------------------------------------------------------------------------------------
+
+_LABEL = re.compile(r"^[\s>#*_\-]*(objects?|parts?|part names?|reason(?:ing)?)[\s*_]*:[\s*_]*(.*)$", re.I)
+_FENCE = re.compile(r"^\s*```(?:json)?\s*|\s*```\s*$", re.I)
+
+
+def _fields(text: str) -> dict[str, str]:
+    """Labelled fields of a free-text answer; a field runs until the next label."""
+    out: dict[str, list[str]] = {}
+    current: str | None = None
+    for line in text.splitlines():
+        m = _LABEL.match(line)
+        if m:
+            label = m.group(1).lower()
+            current = "reason" if label.startswith("reason") else ("objects" if label.startswith("object") else "part")
+            out.setdefault(current, [])
+            if m.group(2).strip():
+                out[current].append(m.group(2))
+        elif current is not None and line.strip():
+            out[current].append(line)
+    return {k: "\n".join(v).strip() for k, v in out.items()}
+
+
+def _clean(s: str) -> str:
+    s = re.sub(r"[*_`\"“”]", "", s)
+    s = re.sub(r"^\s*(?:[-•]|\d+[.)])\s*", "", s)
+    return " ".join(s.strip().strip(".;:'’").split())
+
+
+def _split_list(value: str) -> list[str]:
+    parts = re.split(r",|;|\n|/|\band\b|\bor\b", value, flags=re.I)
+    return [c for c in (_clean(p) for p in parts) if c]
+
+
+def _is_none(value: str) -> bool:
+    v = _clean(value).lower().rstrip(".")
+    return v in _NONE_WORDS or v.startswith("none ")
+
+
+def _match_objects(candidates: list[str], objects: list[str]) -> list[str]:
+    """Given objects named by the answer's items, in the answer's order (plurals and articles allowed)."""
+    found: list[str] = []
+    for cand in candidates:
+        c = cand.lower()
+        hits = []
+        for obj in objects:
+            o = re.escape(obj.lower())
+            m = re.search(rf"(?<![a-z0-9]){o}(?:s|es)?(?![a-z0-9])", c)
+            if m:
+                hits.append((m.start(), -len(obj), obj))
+        for _, _, obj in sorted(hits):
+            if obj not in found:
+                found.append(obj)
+    return found
+
+
+def _strip_object(name: str, object_name: str) -> str:
+    """"the mug's handle", "mug handle", "handle of the mug" -> "handle"."""
+    n = _clean(name)
+    o = re.escape(object_name.lower())
+    low = n.lower()
+    low = re.sub(r"^(?:the|a|an)\s+", "", low)
+    low = re.sub(rf"^{o}(?:'s|’s|s)?\s+", "", low)
+    low = re.sub(rf"\s+of\s+(?:the|a|an)\s+{o}$", "", low)
+    low = re.sub(r"^(?:the|a|an)\s+", "", low)
+    return " ".join(low.split())
+
+
+def _part_names(raw: list[str], object_name: str, exclude: list[str]) -> list[str]:
+    skip = {e.lower() for e in exclude}
+    out: list[str] = []
+    for r in raw:
+        name = _strip_object(r, object_name)
+        if not name or _is_none(name):
+            continue
+        if len(name.split()) > _MAX_PART_WORDS:
+            raise ParseError(f"part name {name!r} is not a name (more than {_MAX_PART_WORDS} words)")
+        if name not in skip and name not in out:
+            out.append(name)
+    return out
+
+
+def _json_answer(text: str) -> dict[str, Any] | None:
+    body = _FENCE.sub("", text.strip())
+    if not body.startswith("{"):
+        return None
+    try:
+        data = json.loads(body)
+    except json.JSONDecodeError as exc:
+        raise ParseError(f"the JSON answer does not parse ({exc.msg} at char {exc.pos})") from exc
+    if not isinstance(data, dict):
+        raise ParseError("the JSON answer is not an object")
+    return data
+
+
+def _json_list(data: dict[str, Any], key: str) -> list[str]:
+    value = data.get(key)
+    if isinstance(value, str):
+        return _split_list(value)
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ParseError(f"the JSON answer has no list of strings under {key!r}")
+    return [c for c in (_clean(v) for v in value) if c]
+
+
+def _reason(data: dict[str, Any]) -> str:
+    r = data.get("reason", "")
+    return r.strip() if isinstance(r, str) else ""
+
+
+def parse_objects(text: str, objects: list[str]) -> Answer:
+    """Which of `objects` the answer says can do the task. Names outside `objects` are ignored; an answer
+    that names things but none of the given objects is a ParseError."""
+    data = _json_answer(text)
+    if data is not None:
+        if "objects" not in data:
+            raise ParseError("the JSON answer has no 'objects'")
+        items = _json_list(data, "objects")
+        reason = _reason(data)
+        raw_value = ", ".join(items)
+    else:
+        f = _fields(text)
+        if "objects" not in f:
+            raise ParseError("the answer has no 'Objects:' line")
+        raw_value = f["objects"]
+        items = _split_list(raw_value)
+        reason = f.get("reason", "")
+    if not items or _is_none(raw_value):
+        return Answer([], reason)
+    found = _match_objects(items, objects)
+    if not found:
+        if all(_is_none(i) for i in items):
+            return Answer([], reason)
+        raise ParseError(f"the answer names {raw_value!r}, none of the objects given ({', '.join(objects)})")
+    return Answer(found, reason)
+
+
+def parse_parts(text: str, object_name: str, kind: Kind = "part", exclude: list[str] | None = None) -> Answer:
+    """Part names from a part or alternatives answer, best first, without the object's name and without
+    `exclude` (the names already tried). An empty list means the LLM has no (more) names."""
+    data = _json_answer(text)
+    if data is not None:
+        key = "parts" if "parts" in data else "part"
+        if key not in data:
+            raise ParseError("the JSON answer has no 'part' or 'parts'")
+        raw = _json_list(data, key)
+        reason = _reason(data)
+    else:
+        f = _fields(text)
+        if "part" not in f:
+            raise ParseError("the answer has no 'Part:' line")
+        raw = _split_list(f["part"])  # "handle or grip" gives both, best first
+        reason = f.get("reason", "")
+    return Answer(_part_names(raw, object_name, exclude or []), reason)
+
+
+def parse(kind: Kind, text: str, *, objects: list[str] | None = None, object_name: str = "",
+          tried: list[str] | None = None) -> Answer:
+    if kind == "objects":
+        return parse_objects(text, objects or [])
+    return parse_parts(text, object_name, kind, exclude=tried)

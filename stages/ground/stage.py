@@ -1,0 +1,73 @@
+"""The ground stage: which detected object can do the task (the object prompt)."""
+
+from __future__ import annotations
+
+from schemas.status import Status
+from stages.base import Batch, Stage
+from stages.ground.base import Grounder, GroundingError
+
+MODES = ("full", "no_reprompt", "vlm_only")
+
+
+def best_detection(detections: list[dict], labels: list[str]) -> dict | None:
+    """The highest-scoring detection of the first label (in the grounder's order) that was detected."""
+    for label in labels:
+        found = [d for d in detections if d["label"] == label]
+        if found:
+            return max(found, key=lambda d: d["score"])
+    return None
+
+
+def record_grounding_error(row: dict, exc: GroundingError) -> None:
+    row["status"] = exc.status.value
+    row["error"] = str(exc)
+    row["llm_raw"] = exc.raw
+
+
+class GroundStage(Stage):
+    name = "ground"
+
+    def __init__(self, grounder: Grounder, mode: str = "full"):
+        if mode not in MODES:
+            raise ValueError(f"[grounding] mode must be one of {MODES}, got {mode!r}")
+        self.grounder = grounder
+        self.mode = mode
+
+    def setup(self) -> None:
+        self.grounder.setup()
+
+    def process(self, rows: Batch) -> None:
+        for row in rows:
+            try:
+                self._ground(row)
+            except GroundingError as exc:
+                record_grounding_error(row, exc)
+
+    def _ground(self, row: dict) -> None:
+        dets = row["detections"] or []
+        if self.mode == "vlm_only":
+            # The paper's VLM-only ablation: no LLM, the top detection and the affordance word itself.
+            best = max(dets, key=lambda d: d["score"])
+            row["grounding_source"] = "none (vlm_only)"
+            self._set_object(row, best, [best["label"]], "vlm_only: no LLM")
+            return
+        row["grounding_source"] = self.grounder.source
+        labels = list(dict.fromkeys(d["label"] for d in sorted(dets, key=lambda d: -d["score"])))
+        choice = self.grounder.choose_objects(row["task"], labels)
+        row["prompt_keys"] = [*row["prompt_keys"], *choice.prompt_keys]
+        best = best_detection(dets, choice.objects)
+        if best is None:
+            row["object_candidates"] = choice.objects
+            row["object_reason"] = choice.reason
+            row["status"] = Status.NO_OBJECT.value
+            row["error"] = f"none of the detected objects {labels} can {row['task']}: {choice.reason}"
+            return
+        self._set_object(row, best, choice.objects, choice.reason)
+
+    @staticmethod
+    def _set_object(row: dict, det: dict, candidates: list[str], reason: str) -> None:
+        row["object_candidates"] = candidates
+        row["object_label"] = det["label"]
+        row["object_score"] = det["score"]
+        row["object_box"] = det["box"]
+        row["object_reason"] = reason

@@ -1,0 +1,50 @@
+"""`gt`: the part mask is the ground-truth region of the task (UMD label id, or AGD20K GT > 0)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from schemas.vocab import UMD_AFFORDANCE_IDS
+from stages.base import Resources
+from stages.errors import InputError, SpecError
+from stages.io import load_label
+from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box
+
+
+class GroundTruthSegmenter:
+    """Ignores the part name: the annotation is the answer. Used to export dataset labels as records."""
+
+    resources = Resources(num_cpus=0.25, batch_size=32)
+
+    def __init__(self, spec: str = "gt"):
+        self.spec = spec
+
+    def setup(self) -> None:
+        pass
+
+    def segment(self, requests: list[PartRequest]) -> list[PartMask | None]:
+        out: list[PartMask | None] = []
+        for req in requests:
+            path = req.row.get("label_path")
+            label = load_label(path, req.image.shape[:2])
+            if str(path).endswith(".mat"):
+                if req.task not in UMD_AFFORDANCE_IDS:
+                    raise InputError(f"task {req.task!r} has no UMD label id (label file {path})")
+                mask = label == UMD_AFFORDANCE_IDS[req.task]
+            else:
+                mask = label > 0
+            mask = clip_to_box(mask, req.object_box)
+            out.append(PartMask(mask, 1.0) if mask.any() else None)
+        return out
+
+    def info(self) -> dict[str, Any]:
+        return {"spec": self.spec, "source": "ground-truth label map"}
+
+
+@SEGMENTERS.register("gt")
+def make(arg: str, **options: Any) -> GroundTruthSegmenter:
+    for key in ("batch_size", "device", "run_detector"):
+        options.pop(key, None)
+    if options:
+        raise SpecError(f"[segmenter] unknown key {sorted(options)[0]!r} for the gt segmenter")
+    return GroundTruthSegmenter("gt" + (f":{arg}" if arg else ""))

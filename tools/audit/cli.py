@@ -1,0 +1,56 @@
+"""`oval audit`: the static HTML report of a run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from tools.audit.data import RunError
+from tools.audit.report import DEFAULT_SAMPLE, build_report
+
+
+def audit(
+    out: Annotated[Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Report directory to write.", show_default=False)],
+    sample: Annotated[
+        int, typer.Option("--sample", "-n", min=0, help="Show at most N records, chosen by a hash of item_id+task.")
+    ] = DEFAULT_SAMPLE,
+    all_records: Annotated[bool, typer.Option("--all", help="Show every matching record (ignores --sample).")] = False,
+    status: Annotated[
+        list[str] | None, typer.Option("--status", "-s", help="Only records with this status (repeatable).")
+    ] = None,
+    task: Annotated[
+        list[str] | None, typer.Option("--task", "-t", help="Only records of this task (repeatable).")
+    ] = None,
+    max_side: Annotated[int, typer.Option("--max-side", min=64, help="Longest side of the overlays (px).")] = 640,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+) -> None:
+    """Write a static HTML report of a run: summary tables and, per record, an overlay (object box,
+    part mask, grasps) beside the task, the LLM's choices and reasons, every part name tried, status
+    and error. Open REPORT/index.html from disk; no server is needed. The summary covers every record;
+    the list is filtered by --status/--task and sampled deterministically.
+
+    Examples:
+
+        oval audit runs/umd -o runs/umd/report
+
+        oval audit runs/umd -o report-failures --status no_part --status no_object --all
+
+        oval audit runs/umd -o report-cut --task cut --sample 50
+    """
+    try:
+        index = build_report(
+            out,
+            output,
+            None if all_records else sample,
+            status or (),
+            task or (),
+            max_side=max_side,
+            progress=progress,
+        )
+    except (RunError, ValueError) as exc:
+        typer.echo(f"oval audit: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(str(index.resolve()))

@@ -1,0 +1,227 @@
+"""The report's HTML: summary tables, filters and one card per record. Every string is escaped."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from html import escape
+from typing import Any
+
+from tools.audit.overlay import BEST_GRASP, DETECTION, GRASP, MASK, OBJECT
+from tools.audit.summary import NONE, Table
+
+# The first column of these summary tables filters the record list when clicked.
+FILTER_COLUMNS = {"status": "status", "task": "task", "object": "object"}
+
+
+@dataclass
+class Card:
+    """One record as the page shows it."""
+
+    rec: dict[str, Any]
+    image: str  # path of the overlay relative to index.html
+    width: int
+    height: int
+    notes: list[str]
+
+
+def _e(value: Any) -> str:
+    return escape("" if value is None else str(value), quote=True)
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return f"<td>{_e(value)}</td>"
+    text = f"{value:.4g}" if isinstance(value, float) else str(value)
+    return f'<td class="num">{text}</td>'
+
+
+def table_html(t: Table) -> str:
+    head = "".join(f"<th>{_e(c)}</th>" for c in t.columns)
+    body = []
+    fkey = FILTER_COLUMNS.get(t.key)
+    for row in t.rows:
+        cells = [_cell(v) for v in row]
+        if fkey and row:
+            cells[0] = f'<td><a href="#records" data-filter="{fkey}={_e(row[0])}">{_e(row[0])}</a></td>'
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    if not t.rows:
+        body.append(f'<tr><td colspan="{len(t.columns)}" class="muted">none</td></tr>')
+    note = f'<p class="note">{_e(t.note)}</p>' if t.note else ""
+    return (
+        f'<figure id="t-{_e(t.key)}"><figcaption>{_e(t.title)}</figcaption>'
+        f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>{note}</figure>"
+    )
+
+
+def _options(select_id: str, label: str, values: list[str]) -> str:
+    opts = '<option value="">all</option>' + "".join(f'<option value="{_e(v)}">{_e(v)}</option>' for v in values)
+    return f'<label>{label} <select id="{select_id}">{opts}</select></label>'
+
+
+def _parts(rec: dict[str, Any]) -> str:
+    tried = rec.get("parts_tried") or []
+    reasons = rec.get("part_reasons") or []
+    if not tried:
+        return '<span class="muted">none</span>'
+    items = []
+    for i, name in enumerate(tried):
+        reason = reasons[i] if i < len(reasons) else None
+        hit = name == rec.get("part") and i == len(tried) - 1
+        mark = ' class="hit" title="this name segmented"' if hit else ""
+        text = f"<b>{_e(name)}</b>" + (f" &mdash; {_e(reason)}" if reason else "")
+        items.append(f"<li{mark}>{text}</li>")
+    return "<ol>" + "".join(items) + "</ol>"
+
+
+def _grasps(rec: dict[str, Any]) -> str:
+    grasps = rec.get("grasps") or []
+    if not grasps:
+        return '<span class="muted">none</span>'
+    best = max(grasps, key=lambda g: g.get("score") or 0.0)
+    pick = best.get("pick") or {}
+    parts = [f"{len(grasps)}; best score {best.get('score') or 0:.3f}"]
+    if best.get("width") is not None:
+        parts.append(f"width {1000 * best['width']:.1f} mm")
+    if pick and pick.get("x") is not None:
+        parts.append(
+            f"pick x {pick['x']:.3f} y {pick['y']:.3f} z {pick['z']:.3f} m, yaw {pick['yaw']:.2f} rad"
+            + (f" ({_e(rec.get('grasp_frame'))} frame)" if rec.get("grasp_frame") else "")
+        )
+    return _e(", ".join(parts))
+
+
+def _row(dt: str, dd: str) -> str:
+    return f"<dt>{dt}</dt><dd>{dd}</dd>"
+
+
+def card_html(card: Card, anchor: str) -> str:
+    rec = card.rec
+    status = rec.get("status") or ""
+    obj = rec.get("object_label") or NONE
+    text = " ".join(
+        str(v) for v in (rec.get("item_id"), rec.get("task"), obj, rec.get("part"), rec.get("error"), status) if v
+    ).lower()
+    rows = []
+    score = rec.get("object_score")
+    obj_text = f"<b>{_e(rec.get('object_label'))}</b>" + (f" ({score:.2f})" if score is not None else "")
+    rows.append(_row("object", obj_text if rec.get("object_label") else '<span class="muted">none</span>'))
+    if rec.get("object_reason"):
+        rows.append(_row("why", _e(rec["object_reason"])))
+    if rec.get("object_candidates"):
+        rows.append(_row("candidates", _e(", ".join(rec["object_candidates"]))))
+    dets = rec.get("detections") or []
+    if dets:
+        rows.append(_row("detected", _e(", ".join(f"{d.get('label')} {d.get('score') or 0:.2f}" for d in dets))))
+    part = rec.get("part")
+    rows.append(_row("part", f"<b>{_e(part)}</b>" if part else '<span class="muted">none</span>'))
+    if rec.get("part_reason"):
+        rows.append(_row("why", _e(rec["part_reason"])))
+    rnd = rec.get("part_round")
+    rows.append(_row("parts tried", _parts(rec) + (f' <span class="muted">round {rnd}</span>' if rnd else "")))
+    if rec.get("mask_score") is not None:
+        rows.append(_row("mask score", f"{rec['mask_score']:.3f}"))
+    rows.append(_row("grasps", _grasps(rec)))
+    if rec.get("error"):
+        rows.append(_row("error", f'<span class="error">{_e(rec["error"])}</span>'))
+    if rec.get("llm_raw"):
+        rows.append(_row("LLM answer", f"<pre>{_e(rec['llm_raw'])}</pre>"))
+    if rec.get("grounding_source"):
+        rows.append(_row("grounding", _e(rec["grounding_source"])))
+    keys = rec.get("prompt_keys") or []
+    if keys:
+        rows.append(_row("prompt keys", "<br>".join(f"<code>{_e(k)}</code>" for k in keys)))
+    ms = rec.get("stage_ms") or {}
+    if ms:
+        rows.append(_row("stage ms", _e(", ".join(f"{k} {v:.0f}" for k, v in ms.items() if v is not None))))
+    backends = rec.get("backends") or {}
+    if backends:
+        rows.append(_row("backends", _e(", ".join(f"{k} {v}" for k, v in backends.items() if v))))
+    for note in card.notes:
+        rows.append(_row("note", f'<span class="muted">{_e(note)}</span>'))
+    title = f"{_e(rec.get('item_id'))} &middot; {_e(rec.get('task'))}"
+    return (
+        f'<article class="rec" id="{_e(anchor)}" data-status="{_e(status)}" data-task="{_e(rec.get("task"))}"'
+        f' data-object="{_e(obj)}" data-text="{_e(text)}">'
+        f'<a href="{_e(card.image)}"><img src="{_e(card.image)}" width="{card.width}" height="{card.height}"'
+        f' alt="overlay of {_e(rec.get("item_id"))} for {_e(rec.get("task"))}"></a>'
+        f'<div class="info"><h3>{title} <span class="status s-{_e(status)}">{_e(status)}</span>'
+        f' <a class="muted" href="#{_e(anchor)}">#</a></h3>'
+        f"<dl>{''.join(rows)}</dl></div></article>"
+    )
+
+
+def _swatch(bgr: tuple[int, int, int], label: str) -> str:
+    b, g, r = bgr
+    return f'<span><i class="swatch" style="background:rgb({r},{g},{b})"></i>{label}</span>'
+
+
+def page_html(
+    title: str,
+    header: list[str],
+    summary: list[Table],
+    run: list[Table],
+    run_json: dict[str, Any] | None,
+    cards: list[tuple[str, Card]],
+) -> str:
+    """The whole index.html."""
+    statuses = sorted({c.rec.get("status") or "" for _, c in cards})
+    tasks = sorted({c.rec.get("task") or "" for _, c in cards})
+    objects = sorted({c.rec.get("object_label") or NONE for _, c in cards}, key=lambda x: (x == NONE, x))
+    legend = " ".join(
+        [
+            _swatch(OBJECT, "chosen object"),
+            _swatch(DETECTION, "other detections"),
+            _swatch(MASK, "part mask"),
+            _swatch(BEST_GRASP, "best grasp"),
+            _swatch(GRASP, "other grasps (jaws, centre)"),
+        ]
+    )
+    raw = ""
+    if run_json is not None:
+        dumped = json.dumps(run_json, indent=2, ensure_ascii=False, default=str)
+        raw = f"<details><summary>run.json</summary><pre>{_e(dumped)}</pre></details>"
+    run_section = ""
+    if run:
+        run_section = (
+            '<section id="run"><h2>The run (run.json)</h2>'
+            f'<div class="tables">{"".join(table_html(t) for t in run)}</div>{raw}</section>'
+        )
+    return f"""<!doctype html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{_e(title)}</title>
+<link rel="icon" href="data:,">
+<link rel="stylesheet" href="report.css">
+<script src="report.js" defer></script>
+</head>
+<body>
+<header>
+<h1>{_e(title)}</h1>
+{"".join(f"<p>{line}</p>" for line in header)}
+<nav><a href="#summary">summary</a><a href="#run">run</a><a href="#records">records</a></nav>
+</header>
+<section id="summary"><h2>Summary (computed from the records)</h2>
+<div class="tables">{"".join(table_html(t) for t in summary)}</div>
+</section>
+{run_section}
+<section id="records"><h2>Records</h2>
+<div class="filters">
+{_options("f-status", "status", statuses)}
+{_options("f-task", "task", tasks)}
+{_options("f-object", "object", objects)}
+<label>text <input id="f-text" type="search" placeholder="item, part, error..."></label>
+<button id="f-reset" type="button">reset</button>
+<span><b id="shown">{len(cards)}</b> of {len(cards)} shown</span>
+<span class="legend">{legend}</span>
+</div>
+<p id="empty" class="muted">No record matches these filters.</p>
+<div id="rows">
+{"".join(card_html(card, anchor) for anchor, card in cards)}
+</div>
+</section>
+</body>
+</html>
+"""

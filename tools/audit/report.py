@@ -1,0 +1,146 @@
+"""Building the report directory: index.html, report.css/js and one overlay JPEG per shown record."""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import shutil
+from collections.abc import Sequence
+from html import escape
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from schemas.status import Status
+from stages.errors import InputError
+from stages.io import load_rgb
+from tools.audit import overlay
+from tools.audit.data import load_records, load_run_json
+from tools.audit.page import Card, page_html
+from tools.audit.runinfo import run_tables
+from tools.audit.sample import record_key, sample_indices
+from tools.audit.summary import summarize
+
+ASSETS = Path(__file__).parent / "assets"
+DEFAULT_SAMPLE = 200
+JPEG_QUALITY = 88
+
+
+def _check_filter(name: str, wanted: Sequence[str], present: set[str], known: set[str] | None = None) -> None:
+    for value in wanted:
+        if known is not None and value not in known:
+            raise ValueError(f"unknown {name} '{value}'; the {name}es are: {', '.join(sorted(known))}")
+        if known is None and value not in present:
+            raise ValueError(f"no record has {name} '{value}'; the run's {name}s: {', '.join(sorted(present))}")
+
+
+def select(table: pa.Table, sample: int | None, statuses: Sequence[str] = (), tasks: Sequence[str] = ()) -> list[int]:
+    """Indices of the records the report shows: filtered by status/task, then sampled by hash."""
+    item_ids = table.column("item_id").to_pylist()
+    task_col = table.column("task").to_pylist()
+    status_col = table.column("status").to_pylist()
+    _check_filter("status", statuses, set(status_col), {s.value for s in Status if s is not Status.PENDING})
+    _check_filter("task", tasks, set(task_col))
+    keep = [
+        i
+        for i in range(table.num_rows)
+        if (not statuses or status_col[i] in statuses) and (not tasks or task_col[i] in tasks)
+    ]
+    chosen = sample_indices([item_ids[i] for i in keep], [task_col[i] for i in keep], sample)
+    picked = [keep[i] for i in chosen]
+    return sorted(picked, key=lambda i: (item_ids[i], task_col[i]))
+
+
+def _prepare_dir(report_dir: Path) -> Path:
+    """Create report_dir (or reuse an earlier report there); refuse a foreign non-empty directory."""
+    if report_dir.exists() and not report_dir.is_dir():
+        raise ValueError(f"report path {report_dir} exists and is not a directory")
+    if report_dir.is_dir() and any(report_dir.iterdir()) and not (report_dir / "index.html").is_file():
+        raise ValueError(f"{report_dir} is not empty and holds no earlier report: choose another -o")
+    img_dir = report_dir / "img"
+    if img_dir.is_dir():
+        shutil.rmtree(img_dir)
+    img_dir.mkdir(parents=True)
+    return img_dir
+
+
+def _render_all(rows: list[dict], img_dir: Path, max_side: int, progress: bool) -> list[tuple[str, Card]]:
+    cards: list[tuple[str, Card]] = []
+    cached_path: str | None = None
+    cached: np.ndarray | None = None
+    cached_err = ""
+    # Records of one image are adjacent after sorting by item, so each image is read once.
+    for rec in tqdm(rows, desc="audit: overlays", unit="rec", disable=not progress):
+        path = rec.get("rgb_path")
+        if path != cached_path:
+            cached_path, cached, cached_err = path, None, ""
+            try:
+                cached = load_rgb(path)
+            except InputError as exc:
+                cached_err = str(exc)
+        drawn = overlay.render(cached, rec, max_side=max_side, missing=cached_err)
+        key = record_key(rec["item_id"], rec["task"])[:16]
+        name = f"img/{key}.jpg"
+        if not cv2.imwrite(str(img_dir / f"{key}.jpg"), drawn.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+            raise OSError(f"could not write overlay {img_dir / f'{key}.jpg'}")
+        h, w = drawn.image.shape[:2]
+        cards.append((f"r-{key}", Card(rec, name, w, h, drawn.notes)))
+    return cards
+
+
+def build_report(
+    out_dir: Path,
+    report_dir: Path,
+    sample: int | None = DEFAULT_SAMPLE,
+    statuses: Sequence[str] = (),
+    tasks: Sequence[str] = (),
+    max_side: int = 640,
+    progress: bool = True,
+) -> Path:
+    """Write the audit report of the run in `out_dir` to `report_dir`; returns the path of index.html.
+
+    The summary covers every record of the run; the record list shows those matching `statuses` and
+    `tasks`, at most `sample` of them (None: all), chosen by a hash of (item_id, task).
+    """
+    out_dir, report_dir = Path(out_dir), Path(report_dir)
+    table = load_records(out_dir)
+    run_json = load_run_json(out_dir)
+    idx = select(table, sample, statuses, tasks)
+    rows = table.take(pa.array(idx, pa.int64())).to_pylist() if idx else []
+
+    img_dir = _prepare_dir(report_dir)
+    cards = _render_all(rows, img_dir, max_side, progress)
+    n_match = len(select(table, None, statuses, tasks))
+    filters = ", ".join(
+        part
+        for part in (
+            f"status in {{{', '.join(statuses)}}}" if statuses else "",
+            f"task in {{{', '.join(tasks)}}}" if tasks else "",
+        )
+        if part
+    )
+    header = [
+        f"Run <code>{_h(out_dir.resolve())}</code>: {table.num_rows} records, "
+        f"{len(set(table.column('item_id').to_pylist()))} items.",
+        f"Showing {len(cards)} of {n_match} records"
+        + (f" matching {_h(filters)}" if filters else "")
+        + (" (sampled deterministically by a hash of item_id and task)." if len(cards) < n_match else "."),
+        f"Generated {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}"
+        + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
+        + ".",
+    ]
+    html = page_html(f"oval audit: {out_dir.name}", header, summarize(table), run_tables(run_json), run_json, cards)
+    for asset in ("report.css", "report.js"):
+        shutil.copyfile(ASSETS / asset, report_dir / asset)
+    index = report_dir / "index.html"
+    tmp = index.with_suffix(".html.tmp")
+    tmp.write_text(html, encoding="utf-8")
+    os.replace(tmp, index)
+    return index
+
+
+def _h(value: object) -> str:
+    return escape(str(value), quote=True)

@@ -1,0 +1,271 @@
+"""`openai:MODEL`: grounding with any OpenAI-compatible chat-completions server, behind the prompt store.
+
+A question goes: in-process memo -> prompt store -> (coalesced) chat completion -> parse -> one
+corrective follow-up if the answer cannot be read -> store. Only parsed answers are stored.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+from typing import Any
+
+from cache.coalesce import Coalescer
+from cache.store import PromptStore, make_request, new_entry, request_key
+from schemas.status import Status
+from stages.errors import SpecError
+from stages.ground import prompts
+from stages.ground.base import GROUNDERS, GroundingError, ObjectChoice, PartChoice
+from stages.ground.llm_client import ChatClient, LLMError
+from stages.ground.prompts import Answer, Kind, ParseError
+
+DEFAULT_BASE_URL = "https://api.openai.com/v1"
+
+# [grounding] keys this backend reads, with their defaults.
+DEFAULTS: dict[str, Any] = {
+    "base_url": None,  # else $OPENAI_BASE_URL, else OpenAI
+    "api_key_env": "OPENAI_API_KEY",  # the *name* of the variable; the key itself never enters a config
+    "temperature": 0.0,
+    "max_tokens": 256,
+    "seed": None,
+    "structured_output": False,
+    "timeout_s": 60.0,
+    "connect_timeout_s": 10.0,
+    "max_concurrency": 8,
+    "max_retries": 4,
+    "retry_budget": 200,
+    "backoff_s": 0.5,
+    "backoff_max_s": 30.0,
+    "store": None,  # a directory; "none" turns the store off; unset -> the run's OUT/prompt-store
+    "default_store": None,  # set by the pipeline
+}
+_TYPES: dict[str, tuple[type, ...]] = {
+    "temperature": (int, float),
+    "max_tokens": (int,),
+    "seed": (int, type(None)),
+    "structured_output": (bool,),
+    "timeout_s": (int, float),
+    "connect_timeout_s": (int, float),
+    "max_concurrency": (int,),
+    "max_retries": (int,),
+    "retry_budget": (int, type(None)),
+    "backoff_s": (int, float),
+    "backoff_max_s": (int, float),
+    "base_url": (str, type(None)),
+    "api_key_env": (str,),
+    "store": (str, Path, type(None)),
+    "default_store": (str, Path, type(None)),
+}
+
+
+def check_options(options: dict[str, Any]) -> dict[str, Any]:
+    if "api_key" in options:
+        raise SpecError("[grounding] 'api_key' is not read from a config: set api_key_env to the name of "
+                        "an environment variable that holds the key")
+    for key, value in options.items():
+        if key not in DEFAULTS:
+            raise SpecError(f"[grounding] unknown key {key!r}; known: {', '.join(sorted(DEFAULTS))}")
+        types = _TYPES[key]
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise SpecError(f"[grounding] {key} = {value!r} has the wrong type")
+    return {**DEFAULTS, **options}
+
+
+class OpenAIGrounder:
+    def __init__(self, model: str, **options: Any):
+        if not model:
+            raise SpecError("grounding spec 'openai:MODEL' needs a model name, e.g. openai:gpt-4o")
+        opts = check_options(options)
+        self.model = model
+        self.spec = f"openai:{model}"
+        self.source = self.spec
+        self.opts = opts
+        self.structured = bool(opts["structured_output"])
+        self.params: dict[str, Any] = {"temperature": float(opts["temperature"]),
+                                       "max_tokens": int(opts["max_tokens"])}
+        if opts["seed"] is not None:
+            self.params["seed"] = int(opts["seed"])
+        store = opts["store"] if opts["store"] is not None else opts["default_store"]
+        self.store_path: Path | None = None if store in (None, "", "none") else Path(store)
+        self._init_runtime()
+
+    # -- lifecycle ------------------------------------------------------------------------------------
+
+    def _init_runtime(self) -> None:
+        self._client: ChatClient | None = None
+        self._store: PromptStore | None = None
+        self._memo: dict[tuple, tuple[Answer, str] | GroundingError] = {}
+        self._coalescer = Coalescer()
+        self._lock = threading.Lock()
+        self._counts = {"questions": 0, "memo_hits": 0, "store_hits": 0, "followups": 0,
+                        "unparsed": 0, "llm_errors": 0}
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items()
+                if k not in ("_client", "_store", "_memo", "_coalescer", "_lock", "_counts")}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._init_runtime()
+
+    def setup(self) -> None:
+        with self._lock:
+            if self._client is not None:
+                return
+            base_url = self.opts["base_url"] or os.environ.get("OPENAI_BASE_URL") or DEFAULT_BASE_URL
+            api_key = os.environ.get(self.opts["api_key_env"]) or None
+            if api_key is None and base_url.rstrip("/") == DEFAULT_BASE_URL:
+                raise SpecError(f"openai grounding: ${self.opts['api_key_env']} is not set (OpenAI needs a key)")
+            if self.store_path is not None:
+                self._store = PromptStore(self.store_path)
+            self._client = ChatClient(
+                base_url, api_key,
+                timeout_s=float(self.opts["timeout_s"]),
+                connect_timeout_s=float(self.opts["connect_timeout_s"]),
+                max_concurrency=int(self.opts["max_concurrency"]),
+                max_retries=int(self.opts["max_retries"]),
+                retry_budget=self.opts["retry_budget"],
+                backoff_s=float(self.opts["backoff_s"]),
+                backoff_max_s=float(self.opts["backoff_max_s"]),
+            )
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+        if self._store is not None:
+            self._store.close()
+        self._client = self._store = None
+
+    # -- the Grounder protocol ------------------------------------------------------------------------
+
+    def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
+        names = prompts.canonical_names(objects)
+        question = {"task": task, "objects": names}
+        ans, key = self._ask("objects", ("objects", task, tuple(names)), question,
+                             prompts.object_prompt(task, names),
+                             lambda text: prompts.parse_objects(text, names))
+        return ObjectChoice(list(ans.names), ans.reason, [key])
+
+    def choose_part(self, task: str, object_name: str) -> PartChoice:
+        question = {"task": task, "object": object_name}
+        ans, key = self._ask("part", ("part", task, object_name), question,
+                             prompts.part_prompt(task, object_name),
+                             lambda text: prompts.parse_parts(text, object_name, "part"))
+        return PartChoice(list(ans.names), ans.reason, [key])
+
+    def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:
+        names = prompts.canonical_names(tried)
+        question = {"task": task, "object": object_name, "tried": names}
+        ans, key = self._ask("alternatives", ("alternatives", task, object_name, tuple(names)), question,
+                             prompts.alternatives_prompt(task, object_name, names),
+                             lambda text: prompts.parse_parts(text, object_name, "alternatives", exclude=names))
+        return PartChoice(list(ans.names), ans.reason, [key])
+
+    def info(self) -> dict[str, Any]:
+        return {
+            "spec": self.spec,
+            "model": self.model,
+            "params": dict(self.params),
+            "structured_output": self.structured,
+            "template_version": prompts.TEMPLATE_VERSION,
+            "store": str(self.store_path) if self.store_path else None,
+        }
+
+    def usage(self) -> dict[str, int]:
+        """Counters for the run summary: HTTP requests sent (every attempt), store hits, tokens, ..."""
+        with self._lock:
+            out = dict(self._counts)
+        client = self._client.counters if self._client is not None else {}
+        for k in ("requests", "retries", "failures", "prompt_tokens", "completion_tokens"):
+            out[k] = int(client.get(k, 0))
+        out["coalesced"] = self._coalescer.coalesced
+        return out
+
+    # -- internals ------------------------------------------------------------------------------------
+
+    def _count(self, name: str) -> None:
+        with self._lock:
+            self._counts[name] += 1
+
+    def _request(self, kind: Kind, prompt: str) -> dict[str, Any]:
+        rf = prompts.response_format(kind) if self.structured else None
+        return make_request(self.model, prompts.messages_for(prompt), self.params, rf, prompts.TEMPLATE_VERSION)
+
+    def _ask(self, kind: Kind, memo_key: tuple, question: dict[str, Any], prompt: str,
+             parse_fn: Any) -> tuple[Answer, str]:
+        self._count("questions")
+        hit = self._memo.get(memo_key)
+        if hit is not None:
+            self._count("memo_hits")
+            if isinstance(hit, GroundingError):
+                raise hit
+            return hit
+        if self._client is None:
+            self.setup()
+        request = self._request(kind, prompt)
+        key = request_key(request)
+        try:
+            result = self._coalescer.run(key, lambda: self._resolve(kind, key, request, question, parse_fn))
+        except GroundingError as exc:
+            # An unreadable answer is deterministic enough to keep for this run (never in the store);
+            # a server failure is not kept, so a later item asks again (within the retry budget).
+            if exc.status == Status.LLM_UNPARSED:
+                self._memo[memo_key] = exc
+            raise
+        self._memo[memo_key] = result
+        return result
+
+    def _resolve(self, kind: Kind, key: str, request: dict[str, Any], question: dict[str, Any],
+                 parse_fn: Any) -> tuple[Answer, str]:
+        if self._store is not None:
+            entry = self._store.get(key)
+            if entry is not None:
+                self._count("store_hits")
+                return Answer(list(entry["parsed"]["names"]), entry["parsed"].get("reason", "")), key
+        body = self._body(request["messages"], request["response_format"])
+        first = self._complete(kind, body, raw=None)
+        usage = dict(first.usage)
+        text, followup = first.text, False
+        try:
+            ans = parse_fn(text)
+        except ParseError as exc1:
+            self._count("followups")
+            messages = [*request["messages"], {"role": "assistant", "content": first.text},
+                        {"role": "user", "content": prompts.corrective_prompt(kind, self.structured)}]
+            second = self._complete(kind, self._body(messages, request["response_format"]), raw=first.text)
+            usage = {k: usage.get(k, 0) + second.usage.get(k, 0) for k in set(usage) | set(second.usage)}
+            text, followup = second.text, True
+            try:
+                ans = parse_fn(text)
+            except ParseError as exc2:
+                self._count("unparsed")
+                raw = f"{first.text}\n--- after the follow-up ---\n{second.text}"
+                raise GroundingError(
+                    f"{kind} answer unparsed after one follow-up: {exc2} (first answer: {exc1})",
+                    status=Status.LLM_UNPARSED, raw=raw,
+                ) from None
+        if self._store is not None:
+            self._store.put(new_entry(request, kind, question, text, ans.names, ans.reason, usage,
+                                      first.seconds, followup))
+        return ans, key
+
+    def _body(self, messages: list[dict[str, str]], rf: dict[str, Any] | None) -> dict[str, Any]:
+        body: dict[str, Any] = {"model": self.model, "messages": messages, **self.params}
+        if rf is not None:
+            body["response_format"] = rf
+        return body
+
+    def _complete(self, kind: Kind, body: dict[str, Any], raw: str | None):
+        assert self._client is not None
+        try:
+            return self._client.complete(body)
+        except LLMError as exc:
+            self._count("llm_errors")
+            raise GroundingError(f"{kind} prompt: LLM server failed: {exc}", status=Status.LLM_ERROR,
+                                 raw=raw) from None
+
+
+@GROUNDERS.register("openai")
+def make(arg: str, **options: Any) -> OpenAIGrounder:
+    return OpenAIGrounder(arg, **options)

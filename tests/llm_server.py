@@ -1,0 +1,184 @@
+"""A real chat-completions HTTP server on 127.0.0.1 for tests, scripted per test.
+
+`LLMServer(brain)` answers POST /v1/chat/completions. Scripted replies queued with `push(...)` are used
+first (one per request, in order); after that `brain(body) -> Reply` answers. `PaperBrain` answers the
+paper's three prompts from a {(object, task): [parts]} table in the paper's `Objects:` / `Part:` /
+`Reason:` format (or JSON when the request asks for a json_schema response format).
+
+Every request body and its headers are recorded in `requests` / `headers`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+
+
+@dataclass
+class Reply:
+    status: int = 200
+    body: Any = None  # dict/list -> JSON; str/bytes sent as is
+    headers: dict[str, str] = field(default_factory=dict)
+    delay_s: float = 0.0  # sleep before answering (a timeout when longer than the client's)
+    drop: bool = False  # close the connection without any response
+
+
+def chat(content: str, prompt_tokens: int = 12, completion_tokens: int = 7, finish_reason: str = "stop",
+         model: str = "test-model") -> Reply:
+    return Reply(body={
+        "id": "chatcmpl-test",
+        "object": "chat.completion",
+        "created": int(time.time()),
+        "model": model,
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": content},
+                     "finish_reason": finish_reason}],
+        "usage": {"prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens,
+                  "total_tokens": prompt_tokens + completion_tokens},
+    })
+
+
+_OBJ = re.compile(r"Your task is to (.+?)\. Which of these objects can do this task: (.+?)\n")
+_PART = re.compile(r"Your task is to (.+?) with a (.+?)\. Which part of the")
+_ALT = re.compile(r"Your task is to (.+?) with a (.+?)\. No part of the .+? could be found under these "
+                  r"names: (.+?)\. ")
+
+
+class PaperBrain:
+    """Answers the paper's prompts from a table; counts how often each distinct prompt was asked."""
+
+    def __init__(self, table: dict[tuple[str, str], list[str]], slow_s: float = 0.0):
+        self.table = {(o, t.replace("_", " ")): list(p) for (o, t), p in table.items()}
+        self.slow_s = slow_s
+        self.asked: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, body: dict[str, Any]) -> Reply:
+        prompt = body["messages"][0]["content"]
+        with self._lock:
+            self.asked[prompt] = self.asked.get(prompt, 0) + 1
+        if self.slow_s:
+            time.sleep(self.slow_s)
+        structured = body.get("response_format", {}).get("type") == "json_schema"
+        if m := _OBJ.search(prompt):
+            task, objs = m.group(1), [o.strip() for o in m.group(2).split(",")]
+            chosen = [o for o in objs if (o, task) in self.table]
+            reason = f"{', '.join(chosen) or 'none of them'} can {task}."
+            if structured:
+                return chat(json.dumps({"objects": chosen, "reason": reason}))
+            return chat(f"Objects: {', '.join(chosen) if chosen else 'None'}\nReason: {reason}")
+        if m := _ALT.search(prompt):
+            task, obj, tried = m.group(1), m.group(2), [t.strip() for t in m.group(3).split(",")]
+            rest = [p for p in self.table.get((obj, task), []) if p not in tried][:1]
+            reason = f"Another name for that part of the {obj}."
+            if structured:
+                return chat(json.dumps({"parts": rest, "reason": reason}))
+            return chat(f"Part: {', '.join(rest) if rest else 'None'}\nReason: {reason}")
+        if m := _PART.search(prompt):
+            task, obj = m.group(1), m.group(2)
+            parts = self.table.get((obj, task), [])
+            part = parts[0] if parts else "none"
+            reason = f"The {part} of the {obj} is used to {task}."
+            if structured:
+                return chat(json.dumps({"part": part, "reason": reason}))
+            return chat(f"Part: {part}\nReason: {reason}")
+        return Reply(status=400, body={"error": {"message": "not a prompt this server knows"}})
+
+
+class LLMServer:
+    def __init__(self, brain: Callable[[dict[str, Any]], Reply] | None = None):
+        self.brain = brain or (lambda body: chat("Objects: None\nReason: no brain"))
+        self.requests: list[dict[str, Any]] = []
+        self.headers: list[dict[str, str]] = []
+        self._script: list[Reply] = []
+        self._lock = threading.Lock()
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+            def do_POST(self) -> None:  # noqa: N802 - http.server's name
+                n = int(self.headers.get("Content-Length") or 0)
+                raw = self.rfile.read(n)
+                if not self.path.endswith("/chat/completions"):
+                    self._send(Reply(status=404, body={"error": "not found"}))
+                    return
+                try:
+                    body = json.loads(raw)
+                except ValueError:
+                    self._send(Reply(status=400, body={"error": "body is not JSON"}))
+                    return
+                with server._lock:
+                    server.requests.append(body)
+                    server.headers.append(dict(self.headers.items()))
+                    reply = server._script.pop(0) if server._script else None
+                if reply is None:
+                    reply = server.brain(body)
+                if reply.delay_s:
+                    time.sleep(reply.delay_s)
+                if reply.drop:
+                    self.close_connection = True
+                    try:
+                        self.connection.shutdown(socket.SHUT_RDWR)
+                    except OSError:
+                        pass
+                    return
+                self._send(reply)
+
+            def _send(self, reply: Reply) -> None:
+                body = reply.body
+                if isinstance(body, dict | list):
+                    data = json.dumps(body).encode()
+                    ctype = "application/json"
+                else:
+                    data = body.encode() if isinstance(body, str) else (body or b"")
+                    ctype = "text/plain"
+                try:
+                    self.send_response(reply.status)
+                    self.send_header("Content-Type", ctype)
+                    self.send_header("Content-Length", str(len(data)))
+                    for k, v in reply.headers.items():
+                        self.send_header(k, v)
+                    self.end_headers()
+                    self.wfile.write(data)
+                except OSError:
+                    pass  # the client gave up (a timeout test)
+
+        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._httpd.daemon_threads = True
+        self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+
+    @property
+    def base_url(self) -> str:
+        host, port = self._httpd.server_address[:2]
+        return f"http://{host}:{port}/v1"
+
+    def push(self, *replies: Reply) -> None:
+        with self._lock:
+            self._script.extend(replies)
+
+    def start(self) -> LLMServer:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._httpd.shutdown()
+        self._httpd.server_close()
+
+    def __enter__(self) -> LLMServer:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    def prompts(self) -> list[str]:
+        return [r["messages"][0]["content"] for r in self.requests]

@@ -1,0 +1,1 @@
+"""Exporters of a run's records to other formats (COCO, GraspNet, Contact-GraspNet)."""

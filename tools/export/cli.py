@@ -1,0 +1,11 @@
+"""`oval export <format>`: one sub-command per exporter module."""
+
+from __future__ import annotations
+
+import typer
+
+from tools.export.coco import coco
+
+app = typer.Typer(help="Export a run's records to other formats.", no_args_is_help=True)
+
+app.command("coco")(coco)

@@ -1,0 +1,168 @@
+"""COCO export of a run: one image per item, one instance per record with a part mask (RLE + box).
+
+Categories are the tasks (default) or the part names. Masks stay in the records' compressed RLE, so
+`pycocotools.coco.COCO(path).annToMask(ann)` gives back exactly the record's mask. Only images with at
+least one instance are listed: a failed record is not a negative label.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+from collections import Counter
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import pyarrow as pa
+import typer
+from pycocotools import mask as mask_utils
+from tqdm import tqdm
+
+from tools.audit.data import RunError, load_records
+
+COLUMNS = [
+    "item_id",
+    "task",
+    "status",
+    "rgb_path",
+    "image_width",
+    "image_height",
+    "object_label",
+    "object_box",
+    "part",
+    "mask",
+    "mask_score",
+]
+
+
+class CategoryMode(StrEnum):
+    TASK = "task"
+    PART = "part"
+
+
+def _rle(mask: dict[str, Any]) -> dict[str, Any]:
+    counts = mask["counts"]
+    return {
+        "size": [int(v) for v in mask["size"]],
+        "counts": counts.encode("ascii") if isinstance(counts, str) else counts,
+    }
+
+
+def _xywh(box: list[float] | None) -> list[float] | None:
+    if box is None:
+        return None
+    x0, y0, x1, y1 = (float(v) for v in box)
+    return [x0, y0, x1 - x0, y1 - y0]
+
+
+def coco_dataset(table: pa.Table, categories: CategoryMode | str = CategoryMode.TASK, progress: bool = False) -> dict:
+    """The COCO dict of a records table."""
+    mode = CategoryMode(categories)
+    rows = sorted(table.select(COLUMNS).to_pylist(), key=lambda r: (r["item_id"], r["task"]))
+    with_mask = [r for r in rows if r["mask"] is not None]
+    skipped = Counter(r["status"] for r in rows if r["mask"] is None)
+    for r in with_mask:
+        if mode is CategoryMode.PART and not r["part"]:
+            raise ValueError(f"record ({r['item_id']}, {r['task']}) has a mask but no part name")
+    names = sorted({r["task"] if mode is CategoryMode.TASK else r["part"] for r in with_mask})
+    cat_id = {name: i + 1 for i, name in enumerate(names)}
+    images: dict[str, dict[str, Any]] = {}
+    annotations = []
+    for r in tqdm(with_mask, desc="export coco", unit="rec", disable=not progress):
+        h, w = (int(v) for v in r["mask"]["size"])
+        where = f"record ({r['item_id']}, {r['task']})"
+        if r["image_height"] is not None and (r["image_height"], r["image_width"]) != (h, w):
+            raise ValueError(f"{where}: mask is {w}x{h} but the image is {r['image_width']}x{r['image_height']}")
+        rle = _rle(r["mask"])
+        area = int(mask_utils.area(rle))
+        if area == 0:
+            skipped["empty_mask"] += 1
+            continue
+        img = images.get(r["item_id"])
+        if img is None:
+            img = images[r["item_id"]] = {
+                "id": len(images) + 1,
+                "file_name": r["rgb_path"],
+                "width": w,
+                "height": h,
+                "item_id": r["item_id"],
+            }
+        elif (img["height"], img["width"]) != (h, w):
+            raise ValueError(f"{where}: mask is {w}x{h}, another record of this item is {img['width']}x{img['height']}")
+        annotations.append(
+            {
+                "id": len(annotations) + 1,
+                "image_id": img["id"],
+                "category_id": cat_id[r["task"] if mode is CategoryMode.TASK else r["part"]],
+                "segmentation": {"size": [h, w], "counts": rle["counts"].decode("ascii")},
+                "area": area,
+                "bbox": [float(v) for v in mask_utils.toBbox(rle)],
+                "iscrowd": 0,
+                "score": r["mask_score"],
+                "task": r["task"],
+                "object": r["object_label"],
+                "part": r["part"],
+                "status": r["status"],
+                "object_bbox": _xywh(r["object_box"]),
+            }
+        )
+    return {
+        "info": {
+            "description": "oval-prompt affordance labels",
+            "date_created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            "categories_are": mode.value,
+            "records": len(rows),
+            "records_without_mask": dict(sorted(skipped.items())),
+        },
+        "licenses": [],
+        "images": list(images.values()),
+        "annotations": annotations,
+        "categories": [
+            {"id": i, "name": name, "supercategory": "affordance" if mode is CategoryMode.TASK else "part"}
+            for name, i in cat_id.items()
+        ],
+    }
+
+
+def export_coco(out_dir: Path, out_path: Path, categories: CategoryMode | str = "task", progress: bool = False) -> dict:
+    """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict."""
+    data = coco_dataset(load_records(Path(out_dir), COLUMNS), categories, progress)
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(out_path.name + ".tmp")
+    tmp.write_text(json.dumps(data), encoding="utf-8")
+    os.replace(tmp, out_path)
+    return data
+
+
+def coco(
+    out: Annotated[Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)],
+    output: Annotated[Path, typer.Option("-o", "--output", help="COCO json to write.", show_default=False)],
+    categories: Annotated[
+        CategoryMode, typer.Option("--categories", "-c", help="Category per instance: the task or the part name.")
+    ] = CategoryMode.TASK,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+) -> None:
+    """Export a run's part masks as COCO instances (compressed RLE masks, boxes), one image per item.
+
+    Categories are the tasks (default) or the part names; each instance also carries task, object,
+    part, status, the mask score and the chosen object's box. Records without a mask are counted in
+    info.records_without_mask and left out.
+
+    Examples:
+
+        oval export coco runs/umd -o runs/umd/coco.json
+
+        oval export coco runs/umd -o parts.json --categories part
+    """
+    try:
+        data = export_coco(out, output, categories, progress)
+    except (RunError, ValueError) as exc:
+        typer.echo(f"oval export coco: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(
+        f"{output}: {len(data['annotations'])} instances on {len(data['images'])} images, "
+        f"{len(data['categories'])} categories ({data['info']['categories_are']})"
+    )

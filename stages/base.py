@@ -6,6 +6,7 @@ that are still `pending`; a row that fails gets its status and error and the bat
 
 from __future__ import annotations
 
+import json
 import time
 import traceback
 from dataclasses import dataclass
@@ -54,7 +55,21 @@ class Stage:
     def process(self, rows: Batch) -> Batch | None:
         raise NotImplementedError
 
+    def info(self) -> dict[str, Any]:
+        """What this stage's backend records in each row's `backend_info` (checkpoint, thresholds)."""
+        return {}
+
+    def _record_info(self, batch: Batch) -> None:
+        info = self.info()
+        if not info:
+            return
+        for r in batch:
+            merged = json.loads(r["backend_info"]) if r.get("backend_info") else {}
+            merged.update(info)
+            r["backend_info"] = json.dumps(merged, sort_keys=True, default=str)
+
     def __call__(self, batch: Batch) -> Batch:
+        self._record_info(batch)
         pending = [r for r in batch if r["status"] == Status.PENDING.value]
         if pending:
             for r in pending:

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import typer
 
+from tools.audit.cli import audit
+from tools.export.cli import app as export_app
+
 app = typer.Typer(
     name="oval",
     help="oval-prompt: label robot affordances (object, part mask, grasps) over image corpora.",
@@ -13,6 +16,13 @@ app = typer.Typer(
 )
 
 # Sub-commands (one line each; keep this list sorted by name).
+from tools.label_cli import label_command  # noqa: E402
+from tools.manifest_cli import app as manifest_app  # noqa: E402
+
+app.command("label")(label_command)
+app.add_typer(manifest_app, name="manifest")
+app.command("audit")(audit)
+app.add_typer(export_app, name="export")
 
 
 def main() -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 
 from schemas.record import new_record
@@ -16,17 +15,19 @@ from stages.io import load_rgb
 class DetectStage(Stage):
     name = "detect"
 
-    def __init__(self, detector: Detector, backends: dict[str, str], backend_info: dict, vocabulary=()):
+    def __init__(self, detector: Detector, backends: dict[str, str], vocabulary: list[str] | tuple[str, ...] = ()):
         self.detector = detector
         self.resources = detector.resources
         self.backends = backends
-        self.backend_info = backend_info
         self.vocabulary = list(vocabulary)
+        self._info: dict = {}
 
     def setup(self) -> None:
         self.detector.setup()
-        self.backend_info = {**self.backend_info, "detector": self.detector.info()}
-        self._info_json = json.dumps(self.backend_info, sort_keys=True, default=str)
+        self._info = {"detector": self.detector.info()}
+
+    def info(self) -> dict:
+        return self._info
 
     def expand(self, items: Batch) -> Batch:
         """One pending record per (item, task)."""
@@ -35,7 +36,6 @@ class DetectStage(Stage):
             for task in item.get("tasks") or []:
                 rec = new_record(item, task)
                 rec["backends"] = self.backends
-                rec["backend_info"] = self._info_json
                 records.append(rec)
         return records
 

@@ -18,9 +18,14 @@ class GraspStage(Stage):
         self.planner = planner
         self.resources = planner.resources
         self.tasks = set(tasks)
+        self._info: dict = {}
 
     def setup(self) -> None:
         self.planner.setup()
+        self._info = {"grasp": {**self.planner.info(), "tasks": sorted(self.tasks)}}
+
+    def info(self) -> dict:
+        return self._info
 
     def _wants(self, task: str) -> bool:
         return "*" in self.tasks or task in self.tasks

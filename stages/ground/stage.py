@@ -36,6 +36,9 @@ class GroundStage(Stage):
     def setup(self) -> None:
         self.grounder.setup()
 
+    def info(self) -> dict:
+        return {"grounding": {**self.grounder.info(), "mode": self.mode}}
+
     def process(self, rows: Batch) -> None:
         for row in rows:
             try:

@@ -40,10 +40,15 @@ class SegmentStage(Stage):
         self.grounder = grounder
         self.mode = mode
         self.max_reprompts = max_reprompts if mode == "full" else 0
+        self._info: dict = {}
 
     def setup(self) -> None:
         self.segmenter.setup()
         self.grounder.setup()
+        self._info = {"segmenter": self.segmenter.info(), "max_reprompts": self.max_reprompts}
+
+    def info(self) -> dict:
+        return self._info
 
     def _ask(self, search: _PartSearch, ask) -> None:
         """Call the grounder, booking its time to the ground stage and its keys to the record."""

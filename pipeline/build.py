@@ -1,0 +1,72 @@
+"""Building the stages of a run from its config (plain Python: used inside each Ray actor)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import RunConfig, grasp_enabled
+from stages.base import Stage
+from stages.detect.base import DETECTORS
+from stages.detect.stage import DetectStage
+from stages.errors import SpecError
+from stages.grasp.base import GRASP_PLANNERS
+from stages.grasp.stage import GraspStage
+from stages.ground.base import GROUNDERS, Grounder
+from stages.ground.stage import GroundStage
+from stages.segment.base import SEGMENTERS
+from stages.segment.stage import SegmentStage
+
+PROMPT_STORE_DIR = "prompt-store"
+
+
+def stage_names(config: RunConfig) -> list[str]:
+    names = ["detect", "ground", "segment"]
+    return [*names, "grasp"] if grasp_enabled(config) else names
+
+
+def backend_specs(config: RunConfig) -> dict[str, str]:
+    return {
+        "detector": config.detector.backend,
+        "segmenter": config.segmenter.backend,
+        "grounding": "none (vlm_only)" if config.grounding.mode == "vlm_only" else config.grounding.backend,
+        "grasp": config.grasp.backend if grasp_enabled(config) else "none",
+    }
+
+
+def grounder_options(config: RunConfig, out: Path) -> dict[str, Any]:
+    return {**config.grounding.options, "default_store": str(Path(out) / PROMPT_STORE_DIR)}
+
+
+def build_grounder(config: RunConfig, out: Path) -> Grounder:
+    return GROUNDERS.create(config.grounding.backend, **grounder_options(config, out))
+
+
+def build_stage(name: str, config: RunConfig, out: Path, grounder: Grounder | None = None) -> Stage:
+    """One stage with its backend constructed (models load later, in setup())."""
+    if name == "detect":
+        detector = DETECTORS.create(config.detector.backend, **config.detector.options)
+        return DetectStage(detector, backend_specs(config), config.detector.vocabulary)
+    if name == "ground":
+        return GroundStage(grounder or build_grounder(config, out), config.grounding.mode)
+    if name == "segment":
+        options = {**config.segmenter.options, "run_detector": config.detector.backend}
+        segmenter = SEGMENTERS.create(config.segmenter.backend, **options)
+        return SegmentStage(
+            segmenter,
+            grounder or build_grounder(config, out),
+            config.grounding.mode,
+            config.grounding.max_reprompts,
+        )
+    if name == "grasp":
+        planner = GRASP_PLANNERS.create(config.grasp.backend, **config.grasp.options)
+        return GraspStage(planner, config.grasp.tasks)
+    raise SpecError(f"unknown stage {name!r}")
+
+
+def validate_backends(config: RunConfig, out: Path) -> dict[str, Any]:
+    """Construct every stage once in the driver so a bad spec or option fails before Ray starts.
+
+    Returns each stage's declared resources (construction is cheap: no model loads).
+    """
+    return {name: build_stage(name, config, out).resources for name in stage_names(config)}

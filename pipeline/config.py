@@ -1,0 +1,143 @@
+"""run.toml: sections [run], [detector], [segmenter], [grounding], [grasp].
+
+Each backend section has `backend = "<spec>"` plus keys the stage reads (listed below); every other key
+is an option of the chosen backend, which rejects keys it does not know. Flags override the file.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+
+class ConfigError(ValueError):
+    """A config key or value is wrong; the message names `[section] key`."""
+
+
+@dataclass
+class RunSection:
+    workers: int = 2  # actors per stage (and local Ray CPUs when no cluster is given)
+    batch_size: int = 16  # manifest rows per block
+    limit: int = 0  # 0 = all items
+    ray_address: str = ""  # "" = RAY_ADDRESS or a local instance
+    cpus_per_actor: float = 0.5
+    progress: bool = True
+
+
+@dataclass
+class DetectorSection:
+    backend: str = "gt"
+    vocabulary: list[str] = field(default_factory=list)  # used when a manifest row has no objects
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class SegmenterSection:
+    backend: str = "gt"
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class GroundingSection:
+    backend: str = "table:builtin"
+    mode: str = "full"  # full | no_reprompt | vlm_only (the paper's Table III ablations)
+    max_reprompts: int = 2
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class GraspSection:
+    backend: str = "antipodal"  # or "none"
+    tasks: list[str] = field(default_factory=lambda: ["grasp", "wrap-grasp", "hold", "pick_up", "lift", "carry"])
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class RunConfig:
+    run: RunSection = field(default_factory=RunSection)
+    detector: DetectorSection = field(default_factory=DetectorSection)
+    segmenter: SegmenterSection = field(default_factory=SegmenterSection)
+    grounding: GroundingSection = field(default_factory=GroundingSection)
+    grasp: GraspSection = field(default_factory=GraspSection)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+_SECTIONS = {f.name: f for f in fields(RunConfig)}
+_OPEN_SECTIONS = {"detector", "segmenter", "grounding", "grasp"}  # unknown keys become backend options
+_GRASP_OFF = ("none", "off", "")
+_CHECKS = {
+    ("run", "workers"): lambda v: v >= 1,
+    ("run", "batch_size"): lambda v: v >= 1,
+    ("run", "limit"): lambda v: v >= 0,
+    ("run", "cpus_per_actor"): lambda v: v > 0,
+    ("grounding", "max_reprompts"): lambda v: v >= 0,
+    ("grounding", "mode"): lambda v: v in ("full", "no_reprompt", "vlm_only"),
+}
+
+
+def _check_type(section: str, key: str, value: Any, hint: Any) -> Any:
+    origin = getattr(hint, "__origin__", None)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    ok = (
+        isinstance(value, list) and all(isinstance(x, str) for x in value)
+        if origin is list
+        else isinstance(value, hint) and not (hint in (int, float) and isinstance(value, bool))
+    )
+    if not ok:
+        want = "a list of strings" if origin is list else hint.__name__
+        raise ConfigError(f"[{section}] {key}: expected {want}, got {value!r}")
+    check = _CHECKS.get((section, key))
+    if check is not None and not check(value):
+        raise ConfigError(f"[{section}] {key}: bad value {value!r}")
+    return value
+
+
+def _apply(config: RunConfig, data: dict[str, Any], where: str) -> None:
+    for section, values in data.items():
+        if section not in _SECTIONS:
+            raise ConfigError(f"{where}: unknown section [{section}]; known: {', '.join(_SECTIONS)}")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{where}: [{section}] must be a table")
+        target = getattr(config, section)
+        hints = get_type_hints(type(target))
+        for key, value in values.items():
+            if value is None:
+                continue
+            if key in hints and key != "options":
+                setattr(target, key, _check_type(section, key, value, hints[key]))
+            elif section in _OPEN_SECTIONS:
+                target.options[key] = value
+            else:
+                raise ConfigError(f"{where}: [{section}] unknown key {key!r}; known: {', '.join(hints)}")
+
+
+def load_config(
+    path: Path | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    base: dict[str, dict[str, Any]] | None = None,
+) -> RunConfig:
+    """Defaults, then `base` (a preset), then the file, then command-line overrides."""
+    config = RunConfig()
+    if base:
+        _apply(config, base, "preset")
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: {exc}") from exc
+        _apply(config, data, str(p))
+    if overrides:
+        _apply(config, overrides, "command line")
+    return config
+
+
+def grasp_enabled(config: RunConfig) -> bool:
+    return config.grasp.backend.strip().lower() not in _GRASP_OFF

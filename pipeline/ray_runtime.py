@@ -1,0 +1,38 @@
+"""Starting or joining Ray. Local Ray stays on 127.0.0.1 (REFERENCE.md section 7)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+def loopback_env() -> None:
+    """Keep a local Ray on loopback and quiet; set before ray is imported by anything that starts it."""
+    for key, value in LOOPBACK_ENV.items():
+        os.environ.setdefault(key, value)
+
+
+def connect(address: str = "", num_cpus: int | None = None) -> float:
+    """Join `address` (or RAY_ADDRESS), else start a local instance; reuse one already running.
+
+    Returns the seconds it took (0 when Ray was already up).
+    """
+    loopback_env()
+    import ray
+
+    if ray.is_initialized():
+        return 0.0
+    start = time.perf_counter()
+    address = address or os.environ.get("RAY_ADDRESS", "")
+    common = {"include_dashboard": False, "log_to_driver": False, "logging_level": "WARNING"}
+    if address:
+        ray.init(address=address, **common)
+    else:
+        cpus = max(num_cpus or 0, os.cpu_count() or 1)
+        ray.init(num_cpus=cpus, **common)
+    ctx = ray.data.DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+    return time.perf_counter() - start

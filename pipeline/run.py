@@ -1,0 +1,106 @@
+"""`oval label`: the whole run from a manifest to records, resumable after any kill."""
+
+from __future__ import annotations
+
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+from tqdm import tqdm
+
+from manifests.io import read_manifest
+from pipeline.build import backend_specs, validate_backends
+from pipeline.config import RunConfig
+from pipeline.records import remove_partial_shards, write_shard, written_keys
+from pipeline.summary import git_revision, package_versions, record_stats, write_run_json
+
+
+class RunError(ValueError):
+    """A usage error of the run itself (exit code 2)."""
+
+
+def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
+    """The manifest rows that still have tasks without a record, with only those tasks."""
+    if not done:
+        return items
+    keep, tasks = [], []
+    for i, (item_id, item_tasks) in enumerate(
+        zip(items.column("item_id").to_pylist(), items.column("tasks").to_pylist(), strict=True)
+    ):
+        todo = [t for t in item_tasks if (item_id, t) not in done]
+        if todo:
+            keep.append(i)
+            tasks.append(todo)
+    table = items.take(keep)
+    idx = table.schema.get_field_index("tasks")
+    return table.set_column(idx, "tasks", pa.array(tasks, type=table.schema.field("tasks").type))
+
+
+def check_out_dir(out: Path, resume: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise RunError(f"output {out} exists and is not a directory")
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise RunError(f"output {out} is not empty: pass --resume to continue that run (it is never overwritten)")
+
+
+def label(
+    manifest_path: str | Path,
+    out: str | Path,
+    config: RunConfig,
+    resume: bool = False,
+    progress: bool | None = None,
+) -> dict[str, Any]:
+    """Label every (item, task) of the manifest that has no record in OUT yet. Returns the summary."""
+    out = Path(out)
+    check_out_dir(out, resume)
+    items = read_manifest(manifest_path)
+    if config.run.limit:
+        items = items.slice(0, config.run.limit)
+    resources = validate_backends(config, out)
+    out.mkdir(parents=True, exist_ok=True)
+    remove_partial_shards(out)
+    todo = remaining_items(items, written_keys(out) if resume else set())
+    n_records = sum(len(t) for t in todo.column("tasks").to_pylist())
+
+    from pipeline.plan import build_dataset, record_batches
+    from pipeline.ray_runtime import connect
+
+    started = datetime.now(UTC)
+    t0 = time.perf_counter()
+    ray_s = connect(config.run.ray_address, config.run.workers)
+    t1 = time.perf_counter()
+    written = 0
+    show = config.run.progress if progress is None else progress
+    with tqdm(total=n_records, desc="labelling", unit="rec", disable=not show, dynamic_ncols=True) as bar:
+        if len(todo):
+            for batch in record_batches(build_dataset(todo, config, out, resources)):
+                if len(batch):
+                    write_shard(out, batch)
+                    written += len(batch)
+                    bar.update(len(batch))
+    wall = time.perf_counter() - t1
+    summary = {
+        "out": str(out),
+        "manifest": str(Path(manifest_path).resolve()),
+        "started": started.isoformat(),
+        "finished": datetime.now(UTC).isoformat(),
+        "resumed": resume,
+        "ray_startup_s": round(ray_s, 3),
+        "setup_s": round(t1 - t0, 3),
+        "this_run": {
+            "records_written": written,
+            "items_processed": len(todo),
+            "wall_s": round(wall, 3),
+            "items_per_s": round(len(todo) / wall, 3) if wall > 0 else 0.0,
+            "records_per_s": round(written / wall, 3) if wall > 0 else 0.0,
+        },
+        "records": record_stats(out),
+        "backends": backend_specs(config),
+        "config": config.to_dict(),
+        "versions": package_versions(),
+        "git_revision": git_revision(),
+    }
+    write_run_json(out, summary)
+    return summary

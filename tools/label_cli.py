@@ -1,0 +1,82 @@
+"""`oval label`: run the pipeline over a manifest."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from pipeline.config import load_config
+from pipeline.run import RunError, label
+from pipeline.summary import all_ok, format_summary
+from tools.errors import usage_errors
+
+
+def _overrides(**flags: Any) -> dict[str, dict[str, Any]]:
+    """Command-line flags as config overrides (a flag left out overrides nothing)."""
+    where = {
+        "workers": ("run", "workers"),
+        "limit": ("run", "limit"),
+        "batch_size": ("run", "batch_size"),
+        "ray_address": ("run", "ray_address"),
+        "detector": ("detector", "backend"),
+        "segmenter": ("segmenter", "backend"),
+        "grounding": ("grounding", "backend"),
+        "mode": ("grounding", "mode"),
+        "max_reprompts": ("grounding", "max_reprompts"),
+        "grasp": ("grasp", "backend"),
+    }
+    out: dict[str, dict[str, Any]] = {}
+    for flag, value in flags.items():
+        if value is not None:
+            section, key = where[flag]
+            out.setdefault(section, {})[key] = value
+    return out
+
+
+def label_command(
+    manifest: Annotated[Path, typer.Argument(help="Manifest (.parquet, .csv or .jsonl).")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Output folder (records/, run.json).")],
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="run.toml")] = None,
+    preset: Annotated[str | None, typer.Option(help="A shipped preset (see `oval presets`).")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue a run in OUT: only missing records are made.")] = False,
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster (default: RAY_ADDRESS, else local).")] = None,
+    workers: Annotated[int | None, typer.Option(help="Actors per stage.")] = None,
+    limit: Annotated[int | None, typer.Option(help="Only the first N manifest items.")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Manifest rows per block.")] = None,
+    detector: Annotated[str | None, typer.Option(help="Detector spec: gt, owlv2:ID, grounding-dino:ID.")] = None,
+    segmenter: Annotated[str | None, typer.Option(help="Segmenter spec, e.g. gt, sam:facebook/sam-vit-base.")] = None,
+    grounding: Annotated[str | None, typer.Option(help="table:builtin, table:F.toml or openai:MODEL.")] = None,
+    mode: Annotated[str | None, typer.Option(help="Grounding mode: full | no_reprompt | vlm_only.")] = None,
+    max_reprompts: Annotated[int | None, typer.Option(help="Re-prompt rounds when a part gives no mask.")] = None,
+    grasp: Annotated[str | None, typer.Option(help="Grasp planner: antipodal | none.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Label every (item, task) of MANIFEST into OUT/records/*.parquet.
+
+    Exit code 0 when every record is ok, 1 when some are not (they are in the records with status and
+    error), 2 for a usage or input error.
+
+    Examples:
+
+      oval label umd.parquet -o out/ --detector gt --segmenter gt --grounding table:builtin
+
+      oval label umd.parquet -o out/ --preset oval-prompt --workers 4
+
+      oval label umd.parquet -o out/ --resume
+    """
+    flags = dict(
+        workers=workers, limit=limit, batch_size=batch_size, ray_address=ray_address, detector=detector,
+        segmenter=segmenter, grounding=grounding, mode=mode, max_reprompts=max_reprompts, grasp=grasp,
+    )
+    with usage_errors(RunError):
+        base = None
+        if preset:
+            from pipeline.presets import load_preset
+
+            base = load_preset(preset)
+        cfg = load_config(config, _overrides(**flags), base=base)
+        summary = label(manifest, out, cfg, resume=resume, progress=progress)
+    typer.echo(format_summary(summary))
+    raise typer.Exit(0 if all_ok(summary["records"]) else 1)

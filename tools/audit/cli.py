@@ -27,16 +27,20 @@ def audit(
     max_side: Annotated[int, typer.Option("--max-side", min=64, help="Longest side of the overlays (px).")] = 640,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ) -> None:
-    """Write a static HTML report of a run: summary tables and, per record, an overlay (object box,
-    part mask, grasps) beside the task, the LLM's choices and reasons, every part name tried, status
-    and error. Open REPORT/index.html from disk; no server is needed. The summary covers every record;
-    the list is filtered by --status/--task and sampled deterministically.
+    """Write a static HTML report of a run; open REPORT/index.html from disk.
+
+    The summary (records by status, task and object; parts chosen per
+    object and task; LLM requests, store hits, tokens; time per stage)
+    covers every record. Per record: an overlay (object box, part mask,
+    grasps as jaw lines and centre) beside the task, the LLM's choices
+    and reasons, every part name tried, status and error. The list is
+    filtered by --status/--task and sampled by a hash of item_id+task.
 
     Examples:
 
         oval audit runs/umd -o runs/umd/report
 
-        oval audit runs/umd -o report-failures --status no_part --status no_object --all
+        oval audit runs/umd -o fails -s no_part -s no_object --all
 
         oval audit runs/umd -o report-cut --task cut --sample 50
     """

@@ -145,11 +145,12 @@ def coco(
     ] = CategoryMode.TASK,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ) -> None:
-    """Export a run's part masks as COCO instances (compressed RLE masks, boxes), one image per item.
+    """Export a run's part masks as COCO instances (RLE masks, boxes).
 
-    Categories are the tasks (default) or the part names; each instance also carries task, object,
-    part, status, the mask score and the chosen object's box. Records without a mask are counted in
-    info.records_without_mask and left out.
+    One image per item; categories are the tasks (default) or the part
+    names. Each instance also carries task, object, part, status, the
+    mask score and the chosen object's box. Records without a mask are
+    counted in info.records_without_mask and left out.
 
     Examples:
 

@@ -45,9 +45,8 @@ def chat(content: str, prompt_tokens: int = 12, completion_tokens: int = 7, fini
 
 
 _OBJ = re.compile(r"Your task is to (.+?)\. Which of these objects can do this task: (.+?)\n")
-_PART = re.compile(r"Your task is to (.+?) with a (.+?)\. Which part of the")
-_ALT = re.compile(r"Your task is to (.+?) with a (.+?)\. No part of the .+? could be found under these "
-                  r"names: (.+?)\. ")
+_PART = re.compile(r"Your task is to (.+?)\. Which part of the (.+?) can do this task\?")
+_ALT = re.compile(r"Your task is to (.+?)\. No part of the (.+?) could be found under these names: (.+?)\. ")
 
 
 class PaperBrain:
@@ -155,7 +154,8 @@ class LLMServer:
 
         self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True
-        self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
+                                        daemon=True)
 
     @property
     def base_url(self) -> str:

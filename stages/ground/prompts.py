@@ -63,7 +63,7 @@ def object_prompt(task: str, objects: list[str]) -> str:
 def part_prompt(task: str, object_name: str) -> str:
     """The part prompt, of the object prompt's structure."""
     return (
-        f"Your task is to {task_words(task)} with a {object_name}. "
+        f"Your task is to {task_words(task)}. "
         f"Which part of the {object_name} can do this task?\n"
         "Answer like the following:\n\nPart:\nReason:"
     )
@@ -73,7 +73,7 @@ def alternatives_prompt(task: str, object_name: str, tried: list[str]) -> str:
     """The re-prompt: other names for the part, when segmentation found none of the names tried."""
     names = ", ".join(canonical_names(tried))
     return (
-        f"Your task is to {task_words(task)} with a {object_name}. "
+        f"Your task is to {task_words(task)}. "
         f"No part of the {object_name} could be found under these names: {names}. "
         f"What other names can the part of the {object_name} that can do this task have? "
         "Give names that are not in that list, separated by commas.\n"
@@ -170,6 +170,19 @@ def _is_none(value: str) -> bool:
     return v in _NONE_WORDS or v.startswith("none ")
 
 
+def _forms(name: str) -> str:
+    """A regex for a name and its plurals ("knife" -> knife, knifes, knives)."""
+    n = re.escape(name.lower())
+    forms = [n + "(?:s|es)?"]
+    if name.endswith("fe"):
+        forms.append(re.escape(name[:-2].lower()) + "ves")
+    elif name.endswith("f"):
+        forms.append(re.escape(name[:-1].lower()) + "ves")
+    elif name.endswith("y"):
+        forms.append(re.escape(name[:-1].lower()) + "ies")
+    return "(?:" + "|".join(forms) + ")"
+
+
 def _match_objects(candidates: list[str], objects: list[str]) -> list[str]:
     """Given objects named by the answer's items, in the answer's order (plurals and articles allowed)."""
     found: list[str] = []
@@ -177,8 +190,7 @@ def _match_objects(candidates: list[str], objects: list[str]) -> list[str]:
         c = cand.lower()
         hits = []
         for obj in objects:
-            o = re.escape(obj.lower())
-            m = re.search(rf"(?<![a-z0-9]){o}(?:s|es)?(?![a-z0-9])", c)
+            m = re.search(rf"(?<![a-z0-9]){_forms(obj)}(?![a-z0-9])", c)
             if m:
                 hits.append((m.start(), -len(obj), obj))
         for _, _, obj in sorted(hits):

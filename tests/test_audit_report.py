@@ -1,0 +1,147 @@
+"""The audit report without a browser: files written, figures computed from the records, overlays drawn."""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from html import escape
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from test_audit_records import write_run
+from typer.testing import CliRunner
+
+from schemas.rle import decode_mask
+from tools.audit import build_report, overlay
+from tools.audit.data import load_records
+from tools.audit.sample import record_key
+from tools.audit.summary import summarize
+from tools.cli import app
+
+
+def _articles(html: str) -> list[str]:
+    return re.findall(r'<article class="rec"[^>]*>', html)
+
+
+def test_report_shows_every_record_with_its_overlay(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    index = build_report(out, tmp_path / "report", sample=None, progress=False)
+    html = index.read_text(encoding="utf-8")
+    assert len(_articles(html)) == len(rows)
+    for rec in rows:
+        name = f"img/{record_key(rec['item_id'], rec['task'])[:16]}.jpg"
+        assert f'src="{name}"' in html
+        img = cv2.imread(str(index.parent / name))
+        assert img is not None and img.shape[:2] == (120, 160)
+        for part in rec["parts_tried"]:
+            assert f"<b>{part}</b>" in html
+        for reason in rec["part_reasons"]:
+            assert escape(reason) in html
+        if rec["error"]:
+            assert escape(rec["error"]) in html
+    # Reasons are escaped, never injected as markup.
+    assert "&lt;things&gt; &amp; more" in html and "<things>" not in html
+    assert (index.parent / "report.css").is_file() and (index.parent / "report.js").is_file()
+    # run.json figures are shown, and the missing image is reported on its card.
+    assert "store_hits" in html and "llm_requests" in html
+    assert "rgb file not found" in html
+
+
+def test_summary_counts_come_from_the_records(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    tables = {t.key: t for t in summarize(load_records(out))}
+    want = Counter(r["status"] for r in rows)
+    assert {row[0]: row[1] for row in tables["status"].rows} == dict(want)
+    by_task = {row[0]: row[1] for row in tables["task"].rows}
+    assert by_task == dict(Counter(r["task"] for r in rows))
+    parts = Counter((r["object_label"], r["task"], r["part"]) for r in rows if r["part"])
+    assert {(o, t, p): c for o, t, p, c, _ in tables["parts"].rows} == dict(parts)
+    # The contain records needed a second part name ("inner_body" then "body"): 0% first answers.
+    first = {(o, t): f for o, t, _, _, f in tables["parts"].rows}
+    assert first[("mug", "contain")] == "0.0%" and first[("mug", "grasp")] == "100.0%"
+    detect = next(r for r in tables["stage_ms"].rows if r[0] == "detect")
+    assert float(detect[2]) == pytest.approx(np.mean([r["stage_ms"]["detect"] for r in rows]), abs=0.05)
+    grounding = dict((r[0], r[1]) for r in tables["grounding"].rows)
+    assert grounding["distinct prompts (prompt-store keys)"] == 4
+
+
+def test_filters_and_sampling(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path, n_images=10)
+    html = build_report(out, tmp_path / "r1", statuses=["no_part"], progress=False).read_text(encoding="utf-8")
+    arts = _articles(html)
+    assert len(arts) == sum(r["status"] == "no_part" for r in rows) > 0
+    assert all('data-status="no_part"' in a for a in arts)
+    html = build_report(out, tmp_path / "r2", tasks=["grasp"], sample=3, progress=False).read_text(encoding="utf-8")
+    arts = _articles(html)
+    assert len(arts) == 3 and all('data-task="grasp"' in a for a in arts)
+    assert "sampled deterministically" in html
+    again = build_report(out, tmp_path / "r2", tasks=["grasp"], sample=3, progress=False).read_text(encoding="utf-8")
+    assert _articles(again) == arts
+    assert len(list((tmp_path / "r2" / "img").iterdir())) == 3
+    with pytest.raises(ValueError, match="unknown status 'okay'"):
+        build_report(out, tmp_path / "r3", statuses=["okay"], progress=False)
+    with pytest.raises(ValueError, match="no record has task 'cut'"):
+        build_report(out, tmp_path / "r3", tasks=["cut"], progress=False)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine", encoding="utf-8")
+    with pytest.raises(ValueError, match="not empty"):
+        build_report(out, foreign, progress=False)
+
+
+def test_overlay_draws_mask_box_and_grasps(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    rec = next(r for r in rows if r["status"] == "ok" and r["task"] == "contain")
+    rgb = cv2.cvtColor(cv2.imread(rec["rgb_path"]), cv2.COLOR_BGR2RGB)
+    drawn = overlay.render(rgb, rec).image
+    base = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    mask = decode_mask(rec["mask"])
+    changed = np.any(drawn != base, axis=2)
+    # Most mask pixels are tinted towards the mask colour; a far corner of the image is untouched.
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert changed[inner].mean() > 0.9
+    green_gain = drawn[inner][:, 1].astype(int) - base[inner][:, 1].astype(int)
+    assert np.median(green_gain) > 30
+    assert not changed[-5:, -5:].any()
+    # The best grasp's centre dot is red; the object box edge is orange.
+    best = max(rec["grasps"], key=lambda g: g["score"])
+    u, v = (round(c) for c in best["center_px"])
+    assert tuple(drawn[v, u]) == overlay.BEST_GRASP
+    x0, y0, x1, y1 = (round(c) for c in rec["object_box"])
+    edge = drawn[y0, x1 - 3]  # top edge, right of the label, away from the grasps
+    assert np.abs(edge.astype(int) - np.array(overlay.OBJECT)).max() < 60
+    # The jaw lines sit at the contacts, half the pixel width either side of the centre.
+    half = best["width_px"] / 2
+    for side in (-1, 1):
+        jaw = drawn[v - 2 : v + 3, round(u + side * half)]
+        assert (np.abs(jaw.astype(int) - np.array(overlay.BEST_GRASP)).max(axis=1) < 80).any()
+
+
+def test_overlay_scales_and_reports_what_it_cannot_draw() -> None:
+    rec = {
+        "image_height": 480,
+        "image_width": 960,
+        "mask": None,
+        "object_box": [100.0, 100.0, 300.0, 200.0],
+        "object_label": "knife",
+        "grasps": [{"score": 0.5, "center_px": None, "angle": 0.0, "width_px": 5.0}],
+    }
+    drawn = overlay.render(None, rec, max_side=480, missing="rgb file not found: x.jpg")
+    assert drawn.image.shape == (240, 480, 3)
+    assert any("not found" in n for n in drawn.notes)
+    assert any("lack center_px" in n for n in drawn.notes)
+
+
+def test_cli_audit(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    runner = CliRunner()
+    res = runner.invoke(app, ["audit", str(out), "-o", str(tmp_path / "rep"), "-n", "4", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    index = Path(res.output.strip().splitlines()[-1])
+    assert index.name == "index.html" and len(_articles(index.read_text(encoding="utf-8"))) == 4
+    res = runner.invoke(app, ["audit", str(tmp_path / "nothing"), "-o", str(tmp_path / "rep2")])
+    assert res.exit_code == 2 and "run directory not found" in res.output
+    res = runner.invoke(app, ["audit", "--help"])
+    assert res.exit_code == 0 and "Examples" in res.output

@@ -6,6 +6,7 @@ import typer
 
 from tools.audit.cli import audit
 from tools.export.cli import app as export_app
+from tools.score.cli import score_app
 
 app = typer.Typer(
     name="oval",
@@ -23,6 +24,7 @@ app.command("label")(label_command)
 app.add_typer(manifest_app, name="manifest")
 app.command("audit")(audit)
 app.add_typer(export_app, name="export")
+app.add_typer(score_app, name="score")
 
 
 def main() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+from cache.cli import cache_app
 from tools.audit.cli import audit
 from tools.export.cli import app as export_app
 from tools.score.cli import score_app
@@ -23,6 +24,7 @@ from tools.manifest_cli import app as manifest_app  # noqa: E402
 app.command("label")(label_command)
 app.add_typer(manifest_app, name="manifest")
 app.command("audit")(audit)
+app.add_typer(cache_app, name="cache")
 app.add_typer(export_app, name="export")
 app.add_typer(score_app, name="score")
 

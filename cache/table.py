@@ -1,0 +1,89 @@
+"""The store's decisions as a grounding table (`[[entry]] object, task, parts, reason, can_do`), which the
+`table:FILE.toml` grounder replays without an LLM.
+
+Per (object, task): can_do = the LLM named the object in an object answer (or was asked for its part);
+parts = the part answer's names, then the alternatives' names in the order the re-prompt loop got them
+(by how many names had been tried), without repeats; reason = the part answer's reason (else the object
+answer's). An object the LLM said can do the task but for which it named no part is written with
+can_do = false (a table entry needs parts), and counted in `no_parts`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import tomli_w
+
+
+class TableExportError(ValueError):
+    pass
+
+
+@dataclass
+class _Pair:
+    chosen: int = 0
+    rejected: int = 0
+    object_reason: str = ""
+    part_names: list[str] = field(default_factory=list)
+    part_reason: str | None = None
+    alternatives: list[tuple[list[str], list[str]]] = field(default_factory=list)
+
+
+def models_in(entries: Iterable[dict[str, Any]]) -> set[str]:
+    return {str(e["request"].get("model")) for e in entries}
+
+
+def build_table(entries: list[dict[str, Any]], model: str | None = None) -> tuple[dict[str, Any], dict[str, int]]:
+    """The table document (for tomli_w) and counts: entries, conflicts, no_parts."""
+    models = models_in(entries)
+    if model is None:
+        if len(models) > 1:
+            raise TableExportError(f"the store holds answers of several models ({', '.join(sorted(models))}); "
+                                   "pick one with --model")
+        model = next(iter(models), "")
+    entries = [e for e in entries if e["request"].get("model") == model]
+    pairs: dict[tuple[str, str], _Pair] = {}
+    for e in sorted(entries, key=lambda e: (e.get("time", 0.0), e["key"])):
+        q, names, reason = e["question"], e["parsed"]["names"], e["parsed"].get("reason", "")
+        task = q["task"]
+        if e["kind"] == "objects":
+            for obj in q["objects"]:
+                p = pairs.setdefault((obj, task), _Pair())
+                if obj in names:
+                    p.chosen += 1
+                    p.object_reason = p.object_reason or reason
+                else:
+                    p.rejected += 1
+        elif e["kind"] == "part":
+            p = pairs.setdefault((q["object"], task), _Pair())
+            p.part_names, p.part_reason = list(names), reason
+        else:
+            pairs.setdefault((q["object"], task), _Pair()).alternatives.append((list(q["tried"]), list(names)))
+    out, conflicts, no_parts = [], 0, 0
+    for (obj, task), p in sorted(pairs.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        parts = list(p.part_names)
+        for _, names in sorted(p.alternatives, key=lambda a: (len(a[0]), a[0])):
+            parts.extend(n for n in names if n not in parts)
+        can_do = p.chosen > 0 or p.part_reason is not None
+        conflicts += p.chosen > 0 and p.rejected > 0
+        reason = p.part_reason or p.object_reason
+        if can_do and not parts:
+            no_parts += 1
+            can_do = False
+            reason = f"the LLM said the {obj} can {task} but named no part. {reason}".strip()
+        entry: dict[str, Any] = {"object": obj, "task": task, "parts": parts, "reason": reason, "can_do": can_do}
+        out.append(entry)
+    doc = {"source": f"LLM {model} via the prompt store (oval cache table)", "entry": out}
+    return doc, {"entries": len(out), "conflicts": conflicts, "no_parts": no_parts}
+
+
+def table_toml(entries: list[dict[str, Any]], model: str | None = None) -> tuple[str, dict[str, int]]:
+    doc, counts = build_table(entries, model)
+    header = (
+        "# Grounding table exported from a prompt store: the LLM's decisions, to review, edit and replay\n"
+        "# with `--grounding table:THIS_FILE.toml` (no LLM). parts: best first; the rest are the\n"
+        "# alternatives the re-prompt loop tries in order.\n"
+    )
+    return header + tomli_w.dumps(doc), counts

@@ -118,7 +118,13 @@ def card_html(card: Card, anchor: str) -> str:
     if rec.get("part_reason"):
         rows.append(_row("why", _e(rec["part_reason"])))
     rnd = rec.get("part_round")
-    rows.append(_row("parts tried", _parts(rec) + (f' <span class="muted">round {rnd}</span>' if rnd else "")))
+    if rnd is not None and rnd > 0:
+        after = f' <span class="muted">segmented after {rnd} re-prompt(s)</span>'
+    elif rnd == -1 and rec.get("parts_tried"):
+        after = ' <span class="muted">no name segmented</span>'
+    else:
+        after = ""
+    rows.append(_row("parts tried", _parts(rec) + after))
     if rec.get("mask_score") is not None:
         rows.append(_row("mask score", f"{rec['mask_score']:.3f}"))
     rows.append(_row("grasps", _grasps(rec)))

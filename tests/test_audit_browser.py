@@ -1,0 +1,110 @@
+"""The audit report opened from disk in a real headless Chromium (Debian's /usr/bin/chromium, via Playwright).
+
+`make system-deps` installs chromium; no browser is ever downloaded.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from test_audit_records import write_run
+
+from tools.audit import build_report
+
+CHROMIUM = os.environ.get("OVAL_CHROMIUM", "/usr/bin/chromium")
+# Headless Chromium as root, kept off the network (REFERENCE.md section 7).
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+@pytest.fixture()
+def page(tmp_path: Path):
+    if not Path(CHROMIUM).is_file():
+        pytest.fail(f"{CHROMIUM} not found: run `make system-deps` (installs Debian's chromium)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"),  # a fresh user-data-dir
+            executable_path=CHROMIUM,
+            headless=True,
+            args=FLAGS,
+            viewport={"width": 1280, "height": 900},
+        )
+        try:
+            yield ctx.new_page()
+        finally:
+            ctx.close()
+
+
+def _visible(page) -> list[dict]:
+    return page.eval_on_selector_all(
+        "article.rec", "els => els.filter(e => !e.hidden && e.offsetParent !== null).map(e => ({...e.dataset}))"
+    )
+
+
+def test_report_in_chromium(tmp_path: Path, page) -> None:
+    out, rows = write_run(tmp_path, n_images=8)
+    index = build_report(out, tmp_path / "report", sample=None, progress=False)
+    problems: list[str] = []
+    page.on(
+        "console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type in ("error", "warning") else None
+    )
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url} {r.failure}"))
+    page.goto(index.resolve().as_uri())
+    page.wait_for_load_state("load")
+    page.wait_for_function("[...document.images].every(i => i.complete)")
+
+    images = page.eval_on_selector_all(
+        "article.rec img", "els => els.map(i => [i.getAttribute('src'), i.naturalWidth])"
+    )
+    assert len(images) == len(rows)
+    assert all(w > 0 for _, w in images), [src for src, w in images if w == 0]
+    assert len(_visible(page)) == len(rows)
+
+    # The status filter hides every other status and shows all of this one.
+    page.select_option("#f-status", "no_part")
+    shown = _visible(page)
+    assert {s["status"] for s in shown} == {"no_part"}
+    assert len(shown) == sum(r["status"] == "no_part" for r in rows) > 0
+    assert page.inner_text("#shown") == str(len(shown))
+
+    # Filters combine: status + task.
+    page.select_option("#f-status", "ok")
+    page.select_option("#f-task", "grasp")
+    want = Counter((r["status"], r["task"]) for r in rows)[("ok", "grasp")]
+    assert len(_visible(page)) == want > 0
+    page.click("#f-reset")
+    assert len(_visible(page)) == len(rows)
+
+    # The object filter, set by clicking the "(none)" row of the summary's object table.
+    page.click('#t-object a[data-filter="object=(none)"]')
+    shown = _visible(page)
+    assert len(shown) == sum(r["object_label"] is None for r in rows) > 0
+    assert all(s["object"] == "(none)" for s in shown)
+    assert page.input_value("#f-object") == "(none)"
+
+    # Free text matches the error message.
+    page.click("#f-reset")
+    page.fill("#f-text", "antipodal")
+    assert len(_visible(page)) == sum("antipodal" in (r["error"] or "") for r in rows) > 0
+    page.fill("#f-text", "no such text anywhere")
+    assert _visible(page) == [] and page.is_visible("#empty")
+    page.click("#f-reset")
+
+    shot = tmp_path / "report.png"
+    page.screenshot(path=str(shot), full_page=True)
+    assert shot.stat().st_size > 10_000
+    assert problems == []

@@ -1,0 +1,170 @@
+"""`grounding-dino:<hub id or path>`: open-vocabulary detection with Grounding DINO.
+
+The names go in as one caption, "a mug. a knife." (the model splits phrases at '.'). Each query box
+scores every name as the highest token probability inside that name's tokens (found from the
+tokenizer's character offsets), and takes the name it scores highest: labels are always manifest names,
+never decoded token fragments. Boxes are fractions of the image itself (the processor's batch padding
+is masked), so pixels = fraction x (w, h). Captions longer than the model's text length are split into
+several passes. Threshold 0.5 by default (the paper's); Grounding DINO's authors use 0.35 boxes.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from stages.detect.base import DETECTORS, Detections, DetectRequest
+from stages.errors import SpecError
+from stages.hf import HFBackend, check_range, chunks, name_text, to_pil
+
+DEFAULT_CHECKPOINT = "IDEA-Research/grounding-dino-base"
+
+
+def caption(phrases: list[str]) -> tuple[str, list[tuple[int, int]]]:
+    """"a mug. a knife." and each phrase's character span."""
+    text, spans = "", []
+    for p in phrases:
+        if text:
+            text += " "
+        spans.append((len(text), len(text) + len(p)))
+        text += p + "."
+    return text, spans
+
+
+def token_spans(offsets: list[tuple[int, int]], spans: list[tuple[int, int]]) -> list[list[int]]:
+    """Token indices of each phrase; special tokens have the empty offset (0, 0)."""
+    out: list[list[int]] = [[] for _ in spans]
+    for t, (a, b) in enumerate(offsets):
+        if b <= a:
+            continue
+        for i, (s, e) in enumerate(spans):
+            if a >= s and b <= e:
+                out[i].append(t)
+                break
+    return out
+
+
+def gdino_boxes(
+    logits: np.ndarray, pred_boxes: np.ndarray, names: list[str], tokens: list[list[int]], height: int, width: int,
+    threshold: float,
+) -> Detections:
+    """One caption's raw outputs -> Detections. logits (queries, text_len); pred_boxes (queries, 4) cxcywh."""
+    usable = [i for i, t in enumerate(tokens) if t]
+    if not usable or logits.shape[0] == 0:
+        return Detections()
+    probs = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    per_name = np.stack([probs[:, tokens[i]].max(axis=1) for i in usable], axis=1)  # (queries, names)
+    best = per_name.argmax(axis=1)
+    scores = per_name[np.arange(len(per_name)), best]
+    keep = np.flatnonzero(scores >= threshold)
+    cx, cy, w, h = (pred_boxes[keep, i].astype(np.float64) for i in range(4))
+    boxes = np.stack([(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height], 1)
+    dets = Detections(boxes, scores[keep], [names[usable[i]] for i in best[keep]]).clip(height, width)
+    area = (dets.boxes[:, 2] - dets.boxes[:, 0]) * (dets.boxes[:, 3] - dets.boxes[:, 1])
+    return dets.select(np.flatnonzero(area > 0))
+
+
+def _concat(parts: list[Detections]) -> Detections:
+    if not parts:
+        return Detections()
+    return Detections(
+        np.concatenate([p.boxes for p in parts]), np.concatenate([p.scores for p in parts]),
+        [lab for p in parts for lab in p.labels],
+    )
+
+
+class GroundingDinoDetector(HFBackend):
+    kind = "detector"
+    backend = "grounding-dino"
+    default_checkpoint = DEFAULT_CHECKPOINT
+    OPTIONS: dict[str, Any] = {
+        "threshold": 0.5,
+        "nms_iou": 0.5,
+        "text_template": "a {}",
+        "max_detections": 100,
+    }
+
+    def check(self) -> None:
+        check_range("detector", "threshold", self.opts["threshold"], 0.0, 1.0)
+        check_range("detector", "nms_iou", self.opts["nms_iou"], 0.0, 1.0)
+        if "{}" not in self.opts["text_template"]:
+            raise SpecError(f"[detector] text_template = {self.opts['text_template']!r}: must contain {{}}")
+        if self.opts["max_detections"] < 1:
+            raise SpecError("[detector] max_detections must be >= 1")
+        self.threshold = float(self.opts["threshold"])
+
+    def _load(self, device: str, dtype: str) -> Any:
+        from transformers import GroundingDinoForObjectDetection, GroundingDinoProcessor
+
+        from stages.hf import load_model, load_pretrained
+
+        self.processor = load_pretrained("detector", GroundingDinoProcessor, self.ckpt, self.opts)
+        self.model = load_model("detector", GroundingDinoForObjectDetection, self.ckpt, self.opts, device, dtype)
+        tok_max = int(getattr(self.processor.tokenizer, "model_max_length", 10**6) or 10**6)
+        self.max_text_len = min(int(self.model.config.max_text_len), tok_max)
+        return self.model
+
+    def phrase(self, name: str) -> str:
+        # Grounding DINO was trained on lower-case captions; '.' would split a phrase in two.
+        return self.opts["text_template"].format(name_text(name)).lower().replace(".", " ").strip()
+
+    def captions(self, names: list[str]) -> list[list[str]]:
+        """Split the names into groups whose caption fits the model's text length."""
+        tok = self.processor.tokenizer
+        groups: list[list[str]] = [[]]
+        used = 2  # [CLS] ... [SEP]
+        for name in names:
+            cost = len(tok(self.phrase(name), add_special_tokens=False)["input_ids"]) + 1  # + '.'
+            if cost + 2 > self.max_text_len:
+                raise SpecError(f"[detector] name {name!r} is too long for the model's {self.max_text_len} tokens")
+            if groups[-1] and used + cost > self.max_text_len:
+                groups.append([])
+                used = 2
+            groups[-1].append(name)
+            used += cost
+        return [g for g in groups if g]
+
+    def detect(self, requests: list[DetectRequest]) -> list[Detections]:
+        self._require_setup()
+        work = [(i, g) for i, r in enumerate(requests) if r.names for g in self.captions(list(r.names))]
+        parts: list[list[Detections]] = [[] for _ in requests]
+        for batch in chunks(work, int(self.opts["batch_size"])):
+            for (i, _), dets in zip(batch, self._run([(requests[i], g) for i, g in batch]), strict=True):
+                parts[i].append(dets)
+        out = []
+        for p in parts:
+            dets = _concat(p).nms_per_label(float(self.opts["nms_iou"]))
+            out.append(dets.select(np.arange(min(len(dets), int(self.opts["max_detections"])))))
+        return out
+
+    def _run(self, work: list[tuple[DetectRequest, list[str]]]) -> list[Detections]:
+        import torch
+
+        texts, spans = zip(*(caption([self.phrase(n) for n in names]) for _, names in work), strict=True)
+        inputs = self.processor(
+            images=[to_pil(r.image) for r, _ in work], text=list(texts), padding=True, return_tensors="pt"
+        )
+        enc = self.processor.tokenizer(list(texts), padding=True, return_offsets_mapping=True)
+        if enc["input_ids"] != inputs["input_ids"].tolist():
+            raise RuntimeError("grounding-dino: the tokenizer's ids differ from the processor's")
+        inputs = {k: v.to(self.device) for k, v in inputs.items()}
+        inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
+        with torch.inference_mode():
+            outputs = self.model(**inputs)
+        logits = outputs.logits.float().cpu().numpy()
+        boxes = outputs.pred_boxes.float().cpu().numpy()
+        results = []
+        for j, (req, names) in enumerate(work):
+            h, w = req.image.shape[:2]
+            tokens = token_spans([tuple(o) for o in enc["offset_mapping"][j]], spans[j])
+            results.append(gdino_boxes(logits[j], boxes[j], names, tokens, h, w, self.threshold))
+        return results
+
+    def extra_info(self) -> dict[str, Any]:
+        return {k: self.opts[k] for k in ("threshold", "nms_iou", "text_template", "max_detections")}
+
+
+@DETECTORS.register("grounding-dino")
+def make(arg: str, **options: Any) -> GroundingDinoDetector:
+    return GroundingDinoDetector(arg, **options)

@@ -1,0 +1,115 @@
+"""`owlv2:<hub id or path>`: open-vocabulary detection with OWLv2 (Owlv2ForObjectDetection).
+
+OWLv2's processor pads every image to a square (bottom and right) before resizing, so its boxes are
+fractions of the padded side: pixels = fraction x max(h, w), then clipped to the image. Scores are the
+sigmoid of the class logits, as in transformers' post-processing; each patch gets the one name it
+scores highest, then per-name NMS and the threshold (0.5 by default, the paper's value).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from stages.detect.base import DETECTORS, Detections, DetectRequest
+from stages.errors import SpecError
+from stages.hf import HFBackend, check_range, chunks, name_text, to_pil
+
+DEFAULT_CHECKPOINT = "google/owlv2-base-patch16-ensemble"
+
+
+def owlv2_boxes(
+    logits: np.ndarray, pred_boxes: np.ndarray, names: list[str], height: int, width: int, threshold: float
+) -> Detections:
+    """One image's raw outputs -> Detections in original pixels.
+
+    logits: (patches, queries) with the first len(names) queries real (the rest are padding queries
+    of a batch); pred_boxes: (patches, 4) as (cx, cy, w, h) fractions of the padded square.
+    """
+    n = len(names)
+    if n == 0 or logits.shape[0] == 0:
+        return Detections()
+    real = logits[:, :n].astype(np.float64)
+    best = real.argmax(axis=1)
+    scores = 1.0 / (1.0 + np.exp(-real[np.arange(len(real)), best]))
+    keep = np.flatnonzero(scores >= threshold)
+    side = float(max(height, width))
+    cx, cy, w, h = (pred_boxes[keep, i].astype(np.float64) for i in range(4))
+    boxes = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=1) * side
+    dets = Detections(boxes, scores[keep], [names[i] for i in best[keep]]).clip(height, width)
+    area = (dets.boxes[:, 2] - dets.boxes[:, 0]) * (dets.boxes[:, 3] - dets.boxes[:, 1])
+    return dets.select(np.flatnonzero(area > 0))  # a box wholly in the padding clips to nothing
+
+
+class Owlv2Detector(HFBackend):
+    kind = "detector"
+    backend = "owlv2"
+    default_checkpoint = DEFAULT_CHECKPOINT
+    OPTIONS: dict[str, Any] = {
+        "threshold": 0.5,
+        "nms_iou": 0.5,
+        "text_template": "a photo of a {}",
+        "max_detections": 100,
+    }
+
+    def check(self) -> None:
+        check_range("detector", "threshold", self.opts["threshold"], 0.0, 1.0)
+        check_range("detector", "nms_iou", self.opts["nms_iou"], 0.0, 1.0)
+        if "{}" not in self.opts["text_template"]:
+            raise SpecError(f"[detector] text_template = {self.opts['text_template']!r}: must contain {{}}")
+        if self.opts["max_detections"] < 1:
+            raise SpecError("[detector] max_detections must be >= 1")
+        self.threshold = float(self.opts["threshold"])
+
+    def _load(self, device: str, dtype: str) -> Any:
+        from transformers import Owlv2ForObjectDetection, Owlv2Processor
+
+        from stages.hf import load_model, load_pretrained
+
+        self.processor = load_pretrained("detector", Owlv2Processor, self.ckpt, self.opts)
+        self.model = load_model("detector", Owlv2ForObjectDetection, self.ckpt, self.opts, device, dtype)
+        return self.model
+
+    def texts(self, names: list[str]) -> list[str]:
+        return [self.opts["text_template"].format(name_text(n)) for n in names]
+
+    def detect(self, requests: list[DetectRequest]) -> list[Detections]:
+        self._require_setup()
+        out: list[Detections] = [Detections() for _ in requests]
+        todo = [i for i, r in enumerate(requests) if r.names]
+        for batch in chunks(todo, int(self.opts["batch_size"])):
+            for i, dets in zip(batch, self._run([requests[i] for i in batch]), strict=True):
+                out[i] = dets
+        return out
+
+    def _run(self, requests: list[DetectRequest]) -> list[Detections]:
+        import torch
+
+        inputs = self.processor(
+            text=[self.texts(r.names) for r in requests],
+            images=[to_pil(r.image) for r in requests],
+            return_tensors="pt",
+            truncation=True,
+        )
+        inputs = {k: v.to(self.device) for k, v in inputs.items()}
+        inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
+        with torch.inference_mode():
+            outputs = self.model(**inputs)
+        logits = outputs.logits.float().cpu().numpy()
+        boxes = outputs.pred_boxes.float().cpu().numpy()
+        results = []
+        for j, req in enumerate(requests):
+            h, w = req.image.shape[:2]
+            dets = owlv2_boxes(logits[j], boxes[j], list(req.names), h, w, self.threshold)
+            dets = dets.nms_per_label(float(self.opts["nms_iou"]))
+            results.append(dets.select(np.arange(min(len(dets), int(self.opts["max_detections"])))))
+        return results
+
+    def extra_info(self) -> dict[str, Any]:
+        return {k: self.opts[k] for k in ("threshold", "nms_iou", "text_template", "max_detections")}
+
+
+@DETECTORS.register("owlv2")
+def make(arg: str, **options: Any) -> Owlv2Detector:
+    return Owlv2Detector(arg, **options)

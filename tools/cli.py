@@ -8,6 +8,7 @@ from cache.cli import cache_app
 from tools.audit.cli import audit
 from tools.export.cli import app as export_app
 from tools.score.cli import score_app
+from tools.synth.cli import app as synth_app
 
 app = typer.Typer(
     name="oval",
@@ -27,6 +28,7 @@ app.command("audit")(audit)
 app.add_typer(cache_app, name="cache")
 app.add_typer(export_app, name="export")
 app.add_typer(score_app, name="score")
+app.add_typer(synth_app, name="synth")
 
 
 def main() -> None:

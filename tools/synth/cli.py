@@ -1,0 +1,34 @@
+"""`oval synth ...`: write synthetic data sets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(help="Write synthetic data sets in public layouts.", no_args_is_help=True)
+
+
+@app.command("umd")
+def umd(
+    out: Annotated[Path, typer.Argument(help="Output root (gets tools/, category_split.txt, novel_split.txt).")],
+    scenes: Annotated[int, typer.Option("--scenes", "-n", min=1,
+                                        help="Total frames, dealt round-robin over tool dirs.")] = 34,
+    seed: Annotated[int, typer.Option("--seed", "-s", min=0, help="Same seed, same files.")] = 0,
+    categories: Annotated[str, typer.Option("--categories", "-c",
+                                            help="Comma-separated UMD categories (default: all 17).")] = "",
+    depth_noise: Annotated[bool, typer.Option("--depth-noise/--no-depth-noise",
+                                              help="Kinect-like axial depth noise.")] = True,
+) -> None:
+    """Procedural tools with part-affordance labels, ray-cast at UMD's intrinsics, in UMD's file layout."""
+    from tools.synth.umd import ProgressPrinter, resolve_categories, synth_umd
+
+    try:
+        cats = resolve_categories(categories.split(",")) if categories.strip() else None
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--categories") from exc
+    paths = synth_umd(out, scenes, seed, cats, depth_noise=depth_noise, progress=ProgressPrinter())
+    dirs = sorted({p.parent.name for p in paths})
+    typer.echo(f"wrote {len(paths)} frames in {len(dirs)} tool dirs under {out / 'tools'}; "
+               f"splits: {out / 'category_split.txt'}, {out / 'novel_split.txt'}")

@@ -1,0 +1,75 @@
+"""Writing frames and split files in the UMD part-affordance layout, byte-for-byte reproducibly."""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.io import savemat
+
+from schemas.vocab import UMD_AFFORDANCES
+
+# scipy stamps `time.asctime()` into the 116-byte MAT header; a fixed text keeps files reproducible.
+_MAT_HEADER = b"MATLAB 5.0 MAT-file, written by oval synth umd".ljust(116, b" ")
+JPEG_QUALITY = 95
+N_AFFORDANCES = len(UMD_AFFORDANCES)  # 7
+
+
+def mat_bytes(variables: dict[str, np.ndarray]) -> bytes:
+    """A compressed MAT v5 file with a fixed header (identical input -> identical bytes)."""
+    buf = io.BytesIO()
+    savemat(buf, variables, do_compression=True, format="5")
+    data = bytearray(buf.getvalue())
+    data[:116] = _MAT_HEADER
+    return bytes(data)
+
+
+def rank_from_label(label: np.ndarray) -> np.ndarray:
+    """(H, W, 7) uint8: channel k-1 is 1 where the pixel's label is affordance k, else 0.
+
+    Real UMD ranks every affordance that applies (1 = most likely, 2, ...); a synthetic pixel has exactly
+    one affordance, so its rank map is one-hot and "not this affordance" is 0.
+    """
+    ids = np.arange(1, N_AFFORDANCES + 1, dtype=np.uint8)
+    return (label[:, :, None] == ids[None, None, :]).astype(np.uint8)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _encode(ext: str, img: np.ndarray, params: list[int] | None = None) -> bytes:
+    ok, buf = cv2.imencode(ext, img, params or [])
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode a {img.shape} {img.dtype} image as {ext}")
+    return buf.tobytes()
+
+
+def frame_paths(tool_root: Path, tool_dir: str, frame: int) -> dict[str, Path]:
+    """UMD file names: tools/<tool>_<NN>/<tool>_<NN>_<frame:08d>_{rgb.jpg,depth.png,label.mat,label_rank.mat}."""
+    stem = tool_root / tool_dir / f"{tool_dir}_{frame:08d}"
+    return {k: Path(f"{stem}_{k}{ext}") for k, ext in
+            (("rgb", ".jpg"), ("depth", ".png"), ("label", ".mat"), ("label_rank", ".mat"))}
+
+
+def write_frame(paths: dict[str, Path], rgb: np.ndarray, depth_mm: np.ndarray, label: np.ndarray) -> None:
+    """rgb HxWx3 uint8 (RGB order), depth HxW uint16 mm, label HxW uint8 ids."""
+    if rgb.dtype != np.uint8 or depth_mm.dtype != np.uint16 or label.dtype != np.uint8:
+        raise TypeError(f"write_frame wants uint8/uint16/uint8, got {rgb.dtype}/{depth_mm.dtype}/{label.dtype}")
+    paths["rgb"].parent.mkdir(parents=True, exist_ok=True)
+    jpg = _encode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    _atomic_write(paths["rgb"], jpg)
+    _atomic_write(paths["depth"], _encode(".png", depth_mm))
+    _atomic_write(paths["label"], mat_bytes({"gt_label": label}))
+    _atomic_write(paths["label_rank"], mat_bytes({"gt_label": rank_from_label(label)}))
+
+
+def write_split(path: Path, entries: list[tuple[str, int]]) -> None:
+    """Lines `<1|2> <tool_dir>` (1 = train, 2 = test), sorted by tool dir."""
+    lines = [f"{split} {tool_dir}\n" for tool_dir, split in sorted(entries)]
+    _atomic_write(path, "".join(lines).encode())

@@ -29,7 +29,7 @@ def build_dataset(items: pa.Table, config: RunConfig, out: Path, resources: dict
             fn_constructor_args=(partial(build_stage, name, config, out),),
             batch_format="pyarrow",
             batch_size=res.batch_size,
-            compute=ray.data.ActorPoolStrategy(size=config.run.workers),
+            compute=ray.data.ActorPoolStrategy(min_size=1, max_size=config.run.workers),
             num_cpus=res.num_cpus,
             num_gpus=res.num_gpus,
         )

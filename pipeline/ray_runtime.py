@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
+from pathlib import Path
 
-LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+LOOPBACK_ENV = {
+    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # node IP 127.0.0.1, listen on loopback only
+    "RAY_USAGE_STATS_ENABLED": "0",
+}
 
 
 def loopback_env() -> None:
     """Keep a local Ray on loopback and quiet; set before ray is imported by anything that starts it."""
     for key, value in LOOPBACK_ENV.items():
         os.environ.setdefault(key, value)
+    os.environ.setdefault("RAY_DATA_LOGGING_CONFIG", str(Path(__file__).with_name("ray_data_logging.yaml")))
 
 
 def connect(address: str = "", num_cpus: int | None = None) -> float:
@@ -23,6 +29,7 @@ def connect(address: str = "", num_cpus: int | None = None) -> float:
     import ray
 
     if ray.is_initialized():
+        quiet_ray_data()
         return 0.0
     start = time.perf_counter()
     address = address or os.environ.get("RAY_ADDRESS", "")
@@ -32,7 +39,15 @@ def connect(address: str = "", num_cpus: int | None = None) -> float:
     else:
         cpus = max(num_cpus or 0, os.cpu_count() or 1)
         ray.init(num_cpus=cpus, **common)
+    quiet_ray_data()
+    return time.perf_counter() - start
+
+
+def quiet_ray_data() -> None:
+    """The run draws its own progress bar; Ray Data's bars and advisory warnings would bury it."""
+    import ray
+
+    warnings.filterwarnings("ignore", category=UserWarning, module=r"ray\.data\..*")
     ctx = ray.data.DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
-    return time.perf_counter() - start

@@ -7,10 +7,12 @@ import uuid
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from schemas.record import RECORD_SCHEMA
+from schemas.status import Status
 
 RECORDS_DIR = "records"
 SHARD_GLOB = "shard-*.parquet"
@@ -22,6 +24,13 @@ def records_dir(out: Path) -> Path:
 
 def shard_paths(out: Path) -> list[Path]:
     return sorted(records_dir(out).glob(SHARD_GLOB))
+
+
+def finalize(table: pa.Table) -> pa.Table:
+    """A record that went through every stage still `pending` is `ok`."""
+    status = table.column("status")
+    done = pc.if_else(pc.equal(status, Status.PENDING.value), Status.OK.value, status)
+    return table.set_column(table.schema.get_field_index("status"), RECORD_SCHEMA.field("status"), done)
 
 
 def write_shard(out: Path, table: pa.Table) -> Path:

@@ -13,7 +13,7 @@ from tqdm import tqdm
 from manifests.io import read_manifest
 from pipeline.build import backend_specs, validate_backends
 from pipeline.config import RunConfig
-from pipeline.records import remove_partial_shards, write_shard, written_keys
+from pipeline.records import finalize, remove_partial_shards, write_shard, written_keys
 from pipeline.summary import git_revision, package_versions, record_stats, write_run_json
 
 
@@ -77,7 +77,7 @@ def label(
         if len(todo):
             for batch in record_batches(build_dataset(todo, config, out, resources)):
                 if len(batch):
-                    write_shard(out, batch)
+                    write_shard(out, finalize(batch))
                     written += len(batch)
                     bar.update(len(batch))
     wall = time.perf_counter() - t1

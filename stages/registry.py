@@ -46,9 +46,19 @@ class Registry(Generic[T]):
         return sorted(set(self._factories) | set(self._lazy))
 
     def create(self, spec: str, **options: Any) -> T:
+        """Build the backend a spec names. A dotted name (`mypkg.my_backend:arg`) is a plugin: its module is
+        imported and its `make(arg, **options)` is the factory, so third-party backends need no registration."""
         name, arg = split_spec(spec)
         if name not in self._factories and name in self._lazy:
             importlib.import_module(self._lazy[name])
+        if name not in self._factories and "." in name:
+            try:
+                module = importlib.import_module(name)
+            except ImportError as exc:
+                raise SpecError(f"{self.kind} plugin module {name!r} cannot be imported: {exc}") from exc
+            if not callable(getattr(module, "make", None)):
+                raise SpecError(f"{self.kind} plugin module {name!r} has no make(arg, **options) factory")
+            self._factories[name] = module.make
         if name not in self._factories:
             raise SpecError(f"unknown {self.kind} backend {name!r} in spec {spec!r}; known: {', '.join(self.names())}")
         return self._factories[name](arg, **options)

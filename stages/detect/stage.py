@@ -9,7 +9,15 @@ from schemas.status import Status
 from stages.base import Batch, Row, Stage, fail
 from stages.detect.base import Detector, DetectRequest
 from stages.errors import InputError, ItemError
-from stages.io import load_rgb
+from stages.io import load_depth, load_label, load_rgb
+
+
+def check_inputs(item: Row, shape: tuple[int, int]) -> None:
+    """Fail an item early, with every one of its records, when a file it names is missing or wrong."""
+    if item.get("depth_path"):
+        load_depth(item["depth_path"], shape)
+    if item.get("label_path"):
+        load_label(item["label_path"], shape)
 
 
 class DetectStage(Stage):
@@ -51,6 +59,7 @@ class DetectStage(Stage):
             first = recs[0]
             try:
                 image = load_rgb(first["rgb_path"])
+                check_inputs(first, image.shape[:2])
                 names = list(first.get("objects") or self.vocabulary)
                 if not names:
                     raise InputError(

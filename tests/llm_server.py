@@ -182,3 +182,59 @@ class LLMServer:
 
     def prompts(self) -> list[str]:
         return [r["messages"][0]["content"] for r in self.requests]
+
+
+# ---- stage-level support: rows and a segmenter that recognises only some part names ----------------
+
+class NameSegmenter:
+    """A segmenter that finds a mask only for the part names it knows (the re-prompt loop's test double):
+    `known` maps (object, part) -> True; everything else gives no mask. Records every name it was asked."""
+
+    spec = "names"
+
+    def __init__(self, known: set[tuple[str, str]]):
+        from stages.base import Resources
+
+        self.known = set(known)
+        self.resources = Resources()
+        self.asked: list[tuple[str, str]] = []
+
+    def setup(self) -> None:
+        pass
+
+    def segment(self, requests: list) -> list:
+        import numpy as np
+
+        from stages.segment.base import PartMask
+
+        out = []
+        for req in requests:
+            self.asked.append((req.object_name, req.part_name))
+            if (req.object_name, req.part_name) in self.known:
+                mask = np.zeros(req.image.shape[:2], dtype=bool)
+                mask[1:5, 1:5] = True
+                out.append(PartMask(mask, 0.9))
+            else:
+                out.append(None)
+        return out
+
+    def info(self) -> dict[str, Any]:
+        return {"spec": self.spec}
+
+
+def stage_rows(tmp_path: Any, cases: list[tuple[list[str], str]]) -> list[dict[str, Any]]:
+    """Pending records after detection: one per (detected objects, task), on a tiny 8x8 image."""
+    import cv2
+    import numpy as np
+
+    from schemas.record import new_record
+
+    img = tmp_path / "img.png"
+    cv2.imwrite(str(img), np.full((8, 8, 3), 128, np.uint8))
+    rows = []
+    for i, (objects, task) in enumerate(cases):
+        rec = new_record({"item_id": f"item{i}", "rgb_path": str(img), "objects": objects}, task)
+        rec["detections"] = [{"label": o, "score": 0.9 - 0.1 * k, "box": [0.0, 0.0, 8.0, 8.0]}
+                             for k, o in enumerate(objects)]
+        rows.append(rec)
+    return rows

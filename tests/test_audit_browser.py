@@ -50,7 +50,8 @@ def page(tmp_path: Path):
 
 def _visible(page) -> list[dict]:
     return page.eval_on_selector_all(
-        "article.rec", "els => els.filter(e => !e.hidden && e.offsetParent !== null).map(e => ({...e.dataset}))"
+        "article.rec",
+        "els => els.filter(e => !e.hidden && e.offsetParent !== null).map(e => ({...e.dataset}))",
     )
 
 
@@ -59,7 +60,8 @@ def test_report_in_chromium(tmp_path: Path, page) -> None:
     index = build_report(out, tmp_path / "report", sample=None, progress=False)
     problems: list[str] = []
     page.on(
-        "console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type in ("error", "warning") else None
+        "console",
+        lambda m: problems.append(f"console {m.type}: {m.text}") if m.type in ("error", "warning") else None,
     )
     page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
     page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url} {r.failure}"))

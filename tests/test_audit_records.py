@@ -79,19 +79,30 @@ def write_run(root: Path, n_images: int = 6) -> tuple[Path, list[dict[str, Any]]
         }
         det = {"label": "mug", "score": 0.9, "box": box}
         other = {"label": "bowl", "score": 0.6, "box": [2.0, 2.0, 20.0, 30.0]}
-        for task, part, names in (("grasp", "handle", ["handle"]), ("contain", "body", ["inner_body", "body"])):
+        for task, part, names in (
+            ("grasp", "handle", ["handle"]),
+            ("contain", "body", ["inner_body", "body"]),
+        ):
             rec = new_record(item, task)
             rec.update(
-                detections=[det, other], stage_ms={"detect": 5.0 + i, "ground": 1.0, "segment": 7.0, "grasp": 3.0}
+                detections=[det, other],
+                stage_ms={"detect": 5.0 + i, "ground": 1.0, "segment": 7.0, "grasp": 3.0},
             )
             rec["grounding_source"] = "table:builtin (hand-written)"
-            rec["backends"] = {"detector": "gt", "segmenter": "gt", "grounding": "table:builtin", "grasp": "antipodal"}
+            rec["backends"] = {
+                "detector": "gt",
+                "segmenter": "gt",
+                "grounding": "table:builtin",
+                "grasp": "antipodal",
+            }
             rec["prompt_keys"] = [f"obj-{task}", f"part-mug-{task}"]
             kind = (i + (task == "contain")) % 5
             if i == n_images - 1:
                 rec.update(status="bad_input", error=f"rgb file not found: {item['rgb_path']}")
             elif kind == 4:
-                rec.update(status="no_object", error="the grounder chose none of: mug, bowl", object_candidates=[])
+                rec.update(
+                    status="no_object", error="the grounder chose none of: mug, bowl", object_candidates=[]
+                )
             else:
                 rec.update(
                     object_candidates=["mug"],

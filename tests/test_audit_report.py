@@ -13,7 +13,7 @@ import pytest
 from test_audit_records import write_run
 from typer.testing import CliRunner
 
-from schemas.rle import decode_mask
+from schemas.rle import decode_mask, encode_mask
 from tools.audit import build_report, overlay
 from tools.audit.data import load_records
 from tools.audit.sample import record_key
@@ -69,15 +69,21 @@ def test_summary_counts_come_from_the_records(tmp_path: Path) -> None:
 
 def test_filters_and_sampling(tmp_path: Path) -> None:
     out, rows = write_run(tmp_path, n_images=10)
-    html = build_report(out, tmp_path / "r1", statuses=["no_part"], progress=False).read_text(encoding="utf-8")
+    html = build_report(out, tmp_path / "r1", statuses=["no_part"], progress=False).read_text(
+        encoding="utf-8"
+    )
     arts = _articles(html)
     assert len(arts) == sum(r["status"] == "no_part" for r in rows) > 0
     assert all('data-status="no_part"' in a for a in arts)
-    html = build_report(out, tmp_path / "r2", tasks=["grasp"], sample=3, progress=False).read_text(encoding="utf-8")
+    html = build_report(out, tmp_path / "r2", tasks=["grasp"], sample=3, progress=False).read_text(
+        encoding="utf-8"
+    )
     arts = _articles(html)
     assert len(arts) == 3 and all('data-task="grasp"' in a for a in arts)
     assert "sampled deterministically" in html
-    again = build_report(out, tmp_path / "r2", tasks=["grasp"], sample=3, progress=False).read_text(encoding="utf-8")
+    again = build_report(out, tmp_path / "r2", tasks=["grasp"], sample=3, progress=False).read_text(
+        encoding="utf-8"
+    )
     assert _articles(again) == arts
     assert len(list((tmp_path / "r2" / "img").iterdir())) == 3
     with pytest.raises(ValueError, match="unknown status 'okay'"):
@@ -145,3 +151,27 @@ def test_cli_audit(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "run directory not found" in res.output
     res = runner.invoke(app, ["audit", "--help"])
     assert res.exit_code == 0 and "Examples" in res.output
+
+
+def test_zoom_on_a_small_object() -> None:
+    h, w = 480, 640
+    rgb = np.full((h, w, 3), 200, np.uint8)
+    mask = np.zeros((h, w), bool)
+    mask[300:320, 400:430] = True
+    grasp = {"score": 0.9, "center_px": [415.0, 310.0], "angle": 0.0, "width_px": 30.0}
+    rec = {"mask": encode_mask(mask), "object_box": [398.0, 296.0, 432.0, 324.0], "grasps": [grasp]}
+    region = overlay.focus_region(rec, (h, w))
+    assert region is not None
+    x0, y0, x1, y1 = region
+    assert x0 <= 398 and y0 <= 296 and x1 >= 432 and y1 >= 324 and (x1 - x0) * (y1 - y0) < 0.05 * h * w
+    zoom = overlay.render(rgb, rec, max_side=320, region=region)
+    zh, zw = zoom.image.shape[:2]
+    s = zw / (x1 - x0)
+    assert s == pytest.approx(min(320 / max(x1 - x0, y1 - y0), overlay.MAX_ZOOM), rel=0.02) and s > 1
+    u, v = round((415 - x0) * s), round((310 - y0) * s)
+    assert tuple(zoom.image[v, u]) == overlay.BEST_GRASP
+    # The zoomed mask covers the mask's area scaled by s^2 (tinted pixels, away from the drawn lines).
+    tinted = np.all(
+        np.abs(zoom.image.astype(int) - (np.array([200, 200, 200]) + overlay.MASK) // 2) <= 2, axis=2
+    )
+    assert tinted.sum() == pytest.approx(mask.sum() * s * s, rel=0.35)

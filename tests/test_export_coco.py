@@ -70,11 +70,17 @@ def test_coco_rejects_a_mask_of_the_wrong_size(tmp_path: Path) -> None:
 
 def test_cli_export_coco(tmp_path: Path) -> None:
     out, rows = write_run(tmp_path)
-    res = CliRunner().invoke(app, ["export", "coco", str(out), "-o", str(tmp_path / "c.json"), "--no-progress"])
+    res = CliRunner().invoke(
+        app, ["export", "coco", str(out), "-o", str(tmp_path / "c.json"), "--no-progress"]
+    )
     assert res.exit_code == 0, res.output
     n = sum(r["mask"] is not None for r in rows)
     assert f"{n} instances" in res.output
-    res = CliRunner().invoke(app, ["export", "coco", str(out), "-o", str(tmp_path / "c.json"), "-c", "object"])
+    res = CliRunner().invoke(
+        app, ["export", "coco", str(out), "-o", str(tmp_path / "c.json"), "-c", "object"]
+    )
     assert res.exit_code == 2
-    res = CliRunner().invoke(app, ["export", "coco", str(tmp_path / "missing"), "-o", str(tmp_path / "c.json")])
+    res = CliRunner().invoke(
+        app, ["export", "coco", str(tmp_path / "missing"), "-o", str(tmp_path / "c.json")]
+    )
     assert res.exit_code == 2 and "run directory not found" in res.output

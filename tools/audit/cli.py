@@ -12,19 +12,30 @@ from tools.audit.report import DEFAULT_SAMPLE, build_report
 
 
 def audit(
-    out: Annotated[Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Report directory to write.", show_default=False)],
+    out: Annotated[
+        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Report directory to write.", show_default=False)
+    ],
     sample: Annotated[
-        int, typer.Option("--sample", "-n", min=0, help="Show at most N records, chosen by a hash of item_id+task.")
+        int,
+        typer.Option(
+            "--sample", "-n", min=0, help="Show at most N records, chosen by a hash of item_id+task."
+        ),
     ] = DEFAULT_SAMPLE,
-    all_records: Annotated[bool, typer.Option("--all", help="Show every matching record (ignores --sample).")] = False,
+    all_records: Annotated[
+        bool, typer.Option("--all", help="Show every matching record (ignores --sample).")
+    ] = False,
     status: Annotated[
         list[str] | None, typer.Option("--status", "-s", help="Only records with this status (repeatable).")
     ] = None,
     task: Annotated[
         list[str] | None, typer.Option("--task", "-t", help="Only records of this task (repeatable).")
     ] = None,
-    max_side: Annotated[int, typer.Option("--max-side", min=64, help="Longest side of the overlays (px).")] = 640,
+    max_side: Annotated[
+        int, typer.Option("--max-side", min=64, help="Longest side of the overlays (px).")
+    ] = 640,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ) -> None:
     """Write a static HTML report of a run; open REPORT/index.html from disk.

@@ -2,7 +2,8 @@
 
 Grasps use the record's image-plane fields (GRASP_STRUCT center_px, angle, width_px): the line between
 the two contacts, a short jaw line across each contact, and a dot at the centre. The best-scored grasp
-is red, the others yellow.
+is red, the others yellow. Besides the whole image, `render` can draw a zoom on a region (the object),
+drawn at the zoom's own resolution so that thin lines stay thin.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ DETECTION = (190, 190, 190)
 BEST_GRASP = (0, 0, 255)
 GRASP = (0, 230, 255)
 MAX_GRASPS = 10
+MAX_ZOOM = 4.0
 
 
 @dataclass
@@ -31,17 +33,30 @@ class Overlay:
     notes: list[str] = field(default_factory=list)  # what could not be drawn, and why
 
 
+@dataclass(frozen=True)
+class View:
+    """Image pixels (x, y) map to drawing pixels ((x - ox) * s, (y - oy) * s)."""
+
+    ox: float
+    oy: float
+    s: float
+
+    def pt(self, x: float, y: float) -> tuple[int, int]:
+        return round((x - self.ox) * self.s), round((y - self.oy) * self.s)
+
+
 def _canvas(rec: dict[str, Any], note: str) -> np.ndarray:
     h, w = rec.get("image_height") or 0, rec.get("image_width") or 0
     if not (h and w) and rec.get("mask"):
         h, w = rec["mask"]["size"]
     h, w = (h or 480), (w or 640)
     img = np.full((h, w, 3), 90, np.uint8)
-    cv2.putText(img, note, (10, h // 2), cv2.FONT_HERSHEY_SIMPLEX, max(0.5, w / 900), (255, 255, 255), 1, cv2.LINE_AA)
+    scale = max(0.3, min(1.0, w / 1200))
+    cv2.putText(img, note[:90], (8, h // 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
-def _label(img: np.ndarray, text: str, x: float, y: float, color: tuple[int, int, int]) -> None:
+def _label(img: np.ndarray, text: str, x: int, y: int, color: tuple[int, int, int]) -> None:
     font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1
     (tw, th), base = cv2.getTextSize(text, font, scale, thick)
     x0 = int(min(max(x, 0), max(img.shape[1] - tw - 4, 0)))
@@ -50,43 +65,81 @@ def _label(img: np.ndarray, text: str, x: float, y: float, color: tuple[int, int
     cv2.putText(img, text, (x0 + 2, y0 - base), font, scale, (0, 0, 0), thick, cv2.LINE_AA)
 
 
-def _box(img: np.ndarray, box: list[float], s: float, color: tuple[int, int, int], thick: int, text: str) -> None:
-    x0, y0, x1, y1 = (float(v) * s for v in box)
-    cv2.rectangle(img, (round(x0), round(y0)), (round(x1), round(y1)), color, thick, cv2.LINE_AA)
-    _label(img, text, x0, y0 - 1, color)
+def _box(
+    img: np.ndarray, box: list[float], v: View, color: tuple[int, int, int], thick: int, text: str
+) -> None:
+    p0, p1 = v.pt(box[0], box[1]), v.pt(box[2], box[3])
+    cv2.rectangle(img, p0, p1, color, thick, cv2.LINE_AA)
+    _label(img, text, p0[0], p0[1] - 1, color)
 
 
-def _pt(x: float, y: float) -> tuple[int, int]:
-    return round(x), round(y)
-
-
-def draw_grasp(img: np.ndarray, grasp: dict[str, Any], s: float, color: tuple[int, int, int], thick: int) -> bool:
+def draw_grasp(
+    img: np.ndarray, grasp: dict[str, Any], v: View, color: tuple[int, int, int], thick: int
+) -> bool:
     """Draw one grasp from center_px/angle/width_px; False when it lacks those fields."""
     c, a, wpx = grasp.get("center_px"), grasp.get("angle"), grasp.get("width_px")
     if c is None or a is None or wpx is None or not all(map(math.isfinite, [*c, a, wpx])):
         return False
-    cx, cy = c[0] * s, c[1] * s
-    half = max(wpx * s / 2.0, 2.0)
+    half = wpx / 2.0
     dx, dy = math.cos(a), math.sin(a)  # closing direction in the image
     nx, ny = -dy, dx  # along the jaws
-    jaw = max(6.0, 0.35 * half * 2)
-    p1, p2 = (cx - dx * half, cy - dy * half), (cx + dx * half, cy + dy * half)
-    cv2.line(img, _pt(*p1), _pt(*p2), color, 1, cv2.LINE_AA)
+    jaw = max(6.0 / v.s, 0.7 * half)  # jaw length in image pixels, at least 6 drawing pixels
+    p1, p2 = (c[0] - dx * half, c[1] - dy * half), (c[0] + dx * half, c[1] + dy * half)
+    cv2.line(img, v.pt(*p1), v.pt(*p2), color, 1, cv2.LINE_AA)
     for px, py in (p1, p2):
-        cv2.line(
-            img,
-            _pt(px - nx * jaw / 2, py - ny * jaw / 2),
-            _pt(px + nx * jaw / 2, py + ny * jaw / 2),
-            color,
-            thick + 1,
-            cv2.LINE_AA,
-        )
-    cv2.circle(img, _pt(cx, cy), thick + 2, color, -1, cv2.LINE_AA)
+        j0 = v.pt(px - nx * jaw / 2, py - ny * jaw / 2)
+        j1 = v.pt(px + nx * jaw / 2, py + ny * jaw / 2)
+        cv2.line(img, j0, j1, color, thick + 1, cv2.LINE_AA)
+    cv2.circle(img, v.pt(c[0], c[1]), thick + 2, color, -1, cv2.LINE_AA)
     return True
 
 
-def render(rgb: np.ndarray | None, rec: dict[str, Any], max_side: int = 640, missing: str = "") -> Overlay:
-    """The overlay of one record on its RGB image (HxWx3 uint8 RGB; None draws a grey placeholder)."""
+def focus_region(
+    rec: dict[str, Any], shape: tuple[int, int], margin: float = 0.3
+) -> tuple[int, int, int, int] | None:
+    """The region worth a zoom: object box, mask and grasp centres, with a margin; None if none."""
+    h, w = shape
+    xs: list[float] = []
+    ys: list[float] = []
+    if rec.get("object_box") is not None:
+        b = rec["object_box"]
+        xs += [b[0], b[2]]
+        ys += [b[1], b[3]]
+    if rec.get("mask"):
+        m = decode_mask(rec["mask"])
+        if m.any():
+            rr, cc = np.nonzero(m)
+            sy, sx = h / m.shape[0], w / m.shape[1]
+            xs += [cc.min() * sx, (cc.max() + 1) * sx]
+            ys += [rr.min() * sy, (rr.max() + 1) * sy]
+    for g in rec.get("grasps") or []:
+        if g.get("center_px") is not None:
+            xs.append(g["center_px"][0])
+            ys.append(g["center_px"][1])
+    if not xs:
+        return None
+    x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
+    side = max(x1 - x0, y1 - y0, 16.0) * (1 + 2 * margin)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    rx0, ry0 = int(max(0, cx - side / 2)), int(max(0, cy - side / 2))
+    rx1, ry1 = int(min(w, math.ceil(cx + side / 2))), int(min(h, math.ceil(cy + side / 2)))
+    if rx1 - rx0 < 2 or ry1 - ry0 < 2:
+        return None
+    return rx0, ry0, rx1, ry1
+
+
+def render(
+    rgb: np.ndarray | None,
+    rec: dict[str, Any],
+    max_side: int = 640,
+    missing: str = "",
+    region: tuple[int, int, int, int] | None = None,
+) -> Overlay:
+    """The overlay of one record on its RGB image (HxWx3 uint8 RGB; None draws a grey placeholder).
+
+    The drawing's longest side is at most `max_side`; with `region` (x0, y0, x1, y1 in image pixels)
+    only that part is drawn, enlarged up to MAX_ZOOM times.
+    """
     notes: list[str] = []
     if rgb is None:
         notes.append(missing or "image not found")
@@ -94,15 +147,21 @@ def render(rgb: np.ndarray | None, rec: dict[str, Any], max_side: int = 640, mis
     else:
         base = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     h, w = base.shape[:2]
-    s = min(1.0, max_side / max(h, w))
-    img = cv2.resize(base, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA) if s < 1.0 else base.copy()
+    x0, y0, x1, y1 = region if region is not None else (0, 0, w, h)
+    s = max_side / max(x1 - x0, y1 - y0)
+    s = min(s, MAX_ZOOM) if region is not None else min(s, 1.0)
+    view = View(x0, y0, s)
+    size = (max(1, round((x1 - x0) * s)), max(1, round((y1 - y0) * s)))
+    crop = base[y0:y1, x0:x1]
+    img = cv2.resize(crop, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
 
     rle = rec.get("mask")
     if rle:
         mask = decode_mask(rle)
         if mask.shape != (h, w):
             notes.append(f"mask is {mask.shape[1]}x{mask.shape[0]}, the image {w}x{h}: resized to draw")
-        mask = cv2.resize(mask.astype(np.uint8), (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+            mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        mask = cv2.resize(mask[y0:y1, x0:x1].astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
         tint = np.array(MASK, np.float32)
         img[mask] = (0.5 * img[mask].astype(np.float32) + 0.5 * tint).astype(np.uint8)
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -112,17 +171,18 @@ def render(rgb: np.ndarray | None, rec: dict[str, Any], max_side: int = 640, mis
     for det in rec.get("detections") or []:
         if det.get("box") is None or (chosen is not None and list(det["box"]) == list(chosen)):
             continue
-        _box(img, det["box"], s, DETECTION, 1, f"{det.get('label')} {det.get('score') or 0:.2f}")
+        _box(img, det["box"], view, DETECTION, 1, f"{det.get('label')} {det.get('score') or 0:.2f}")
     if chosen is not None:
         score = rec.get("object_score")
         text = f"{rec.get('object_label') or 'object'}" + (f" {score:.2f}" if score is not None else "")
-        _box(img, chosen, s, OBJECT, 2, text)
+        _box(img, chosen, view, OBJECT, 2, text)
 
     grasps = sorted(rec.get("grasps") or [], key=lambda g: -(g.get("score") or 0.0))
+    shown = grasps[:MAX_GRASPS]
     skipped = 0
-    for i, g in enumerate(reversed(grasps[:MAX_GRASPS])):
-        best = i == min(len(grasps), MAX_GRASPS) - 1
-        skipped += not draw_grasp(img, g, s, BEST_GRASP if best else GRASP, 2 if best else 1)
+    for i, g in enumerate(reversed(shown)):  # the best last, on top
+        best = i == len(shown) - 1
+        skipped += not draw_grasp(img, g, view, BEST_GRASP if best else GRASP, 2 if best else 1)
     if skipped:
         notes.append(f"{skipped} grasp(s) lack center_px/angle/width_px and are not drawn")
     if len(grasps) > MAX_GRASPS:

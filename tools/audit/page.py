@@ -19,10 +19,18 @@ class Card:
     """One record as the page shows it."""
 
     rec: dict[str, Any]
-    image: str  # path of the overlay relative to index.html
+    images: list[View]  # the whole image, then (when useful) a zoom on the object
+    notes: list[str]
+
+
+@dataclass
+class View:
+    """One overlay image of a card."""
+
+    src: str  # path relative to index.html
     width: int
     height: int
-    notes: list[str]
+    label: str  # "whole image" | "zoom"
 
 
 def _e(value: Any) -> str:
@@ -55,7 +63,9 @@ def table_html(t: Table) -> str:
 
 
 def _options(select_id: str, label: str, values: list[str]) -> str:
-    opts = '<option value="">all</option>' + "".join(f'<option value="{_e(v)}">{_e(v)}</option>' for v in values)
+    opts = '<option value="">all</option>' + "".join(
+        f'<option value="{_e(v)}">{_e(v)}</option>' for v in values
+    )
     return f'<label>{label} <select id="{select_id}">{opts}</select></label>'
 
 
@@ -95,12 +105,22 @@ def _row(dt: str, dd: str) -> str:
     return f"<dt>{dt}</dt><dd>{dd}</dd>"
 
 
+def _view(v: View, rec: dict[str, Any]) -> str:
+    alt = f"{v.label} overlay of {rec.get('item_id')} for {rec.get('task')}"
+    return (
+        f'<a class="view" href="{_e(v.src)}" title="{_e(v.label)}">'
+        f'<img src="{_e(v.src)}" width="{v.width}" height="{v.height}" alt="{_e(alt)}"></a>'
+    )
+
+
 def card_html(card: Card, anchor: str) -> str:
     rec = card.rec
     status = rec.get("status") or ""
     obj = rec.get("object_label") or NONE
     text = " ".join(
-        str(v) for v in (rec.get("item_id"), rec.get("task"), obj, rec.get("part"), rec.get("error"), status) if v
+        str(v)
+        for v in (rec.get("item_id"), rec.get("task"), obj, rec.get("part"), rec.get("error"), status)
+        if v
     ).lower()
     rows = []
     score = rec.get("object_score")
@@ -112,7 +132,9 @@ def card_html(card: Card, anchor: str) -> str:
         rows.append(_row("candidates", _e(", ".join(rec["object_candidates"]))))
     dets = rec.get("detections") or []
     if dets:
-        rows.append(_row("detected", _e(", ".join(f"{d.get('label')} {d.get('score') or 0:.2f}" for d in dets))))
+        rows.append(
+            _row("detected", _e(", ".join(f"{d.get('label')} {d.get('score') or 0:.2f}" for d in dets)))
+        )
     part = rec.get("part")
     rows.append(_row("part", f"<b>{_e(part)}</b>" if part else '<span class="muted">none</span>'))
     if rec.get("part_reason"):
@@ -149,8 +171,7 @@ def card_html(card: Card, anchor: str) -> str:
     return (
         f'<article class="rec" id="{_e(anchor)}" data-status="{_e(status)}" data-task="{_e(rec.get("task"))}"'
         f' data-object="{_e(obj)}" data-text="{_e(text)}">'
-        f'<a href="{_e(card.image)}"><img src="{_e(card.image)}" width="{card.width}" height="{card.height}"'
-        f' alt="overlay of {_e(rec.get("item_id"))} for {_e(rec.get("task"))}"></a>'
+        f'<div class="views">{"".join(_view(v, rec) for v in card.images)}</div>'
         f'<div class="info"><h3>{title} <span class="status s-{_e(status)}">{_e(status)}</span>'
         f' <a class="muted" href="#{_e(anchor)}">#</a></h3>'
         f"<dl>{''.join(rows)}</dl></div></article>"

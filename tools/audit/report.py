@@ -19,7 +19,7 @@ from stages.errors import InputError
 from stages.io import load_rgb
 from tools.audit import overlay
 from tools.audit.data import load_records, load_run_json
-from tools.audit.page import Card, page_html
+from tools.audit.page import Card, View, page_html
 from tools.audit.runinfo import run_tables
 from tools.audit.sample import record_key, sample_indices
 from tools.audit.summary import summarize
@@ -27,6 +27,7 @@ from tools.audit.summary import summarize
 ASSETS = Path(__file__).parent / "assets"
 DEFAULT_SAMPLE = 200
 JPEG_QUALITY = 88
+ZOOM_BELOW = 0.25  # add a zoom when the object's region covers less than this share of the image
 
 
 def _check_filter(name: str, wanted: Sequence[str], present: set[str], known: set[str] | None = None) -> None:
@@ -34,10 +35,14 @@ def _check_filter(name: str, wanted: Sequence[str], present: set[str], known: se
         if known is not None and value not in known:
             raise ValueError(f"unknown {name} '{value}'; the {name}es are: {', '.join(sorted(known))}")
         if known is None and value not in present:
-            raise ValueError(f"no record has {name} '{value}'; the run's {name}s: {', '.join(sorted(present))}")
+            raise ValueError(
+                f"no record has {name} '{value}'; the run's {name}s: {', '.join(sorted(present))}"
+            )
 
 
-def select(table: pa.Table, sample: int | None, statuses: Sequence[str] = (), tasks: Sequence[str] = ()) -> list[int]:
+def select(
+    table: pa.Table, sample: int | None, statuses: Sequence[str] = (), tasks: Sequence[str] = ()
+) -> list[int]:
     """Indices of the records the report shows: filtered by status/task, then sampled by hash."""
     item_ids = table.column("item_id").to_pylist()
     task_col = table.column("task").to_pylist()
@@ -81,14 +86,25 @@ def _render_all(rows: list[dict], img_dir: Path, max_side: int, progress: bool) 
                 cached = load_rgb(path)
             except InputError as exc:
                 cached_err = str(exc)
-        drawn = overlay.render(cached, rec, max_side=max_side, missing=cached_err)
         key = record_key(rec["item_id"], rec["task"])[:16]
-        name = f"img/{key}.jpg"
-        if not cv2.imwrite(str(img_dir / f"{key}.jpg"), drawn.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
-            raise OSError(f"could not write overlay {img_dir / f'{key}.jpg'}")
-        h, w = drawn.image.shape[:2]
-        cards.append((f"r-{key}", Card(rec, name, w, h, drawn.notes)))
+        drawn = overlay.render(cached, rec, max_side=max_side, missing=cached_err)
+        views = [_write(drawn.image, img_dir, f"{key}.jpg", "whole image")]
+        shape = drawn.image.shape[:2] if cached is None else cached.shape[:2]
+        region = overlay.focus_region(rec, shape) if cached is not None else None
+        if (
+            region is not None
+            and (region[2] - region[0]) * (region[3] - region[1]) < ZOOM_BELOW * shape[0] * shape[1]
+        ):
+            zoom = overlay.render(cached, rec, max_side=max_side // 2, region=region)
+            views.append(_write(zoom.image, img_dir, f"{key}_zoom.jpg", "zoom"))
+        cards.append((f"r-{key}", Card(rec, views, drawn.notes)))
     return cards
+
+
+def _write(image: np.ndarray, img_dir: Path, name: str, label: str) -> View:
+    if not cv2.imwrite(str(img_dir / name), image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+        raise OSError(f"could not write overlay {img_dir / name}")
+    return View(f"img/{name}", int(image.shape[1]), int(image.shape[0]), label)
 
 
 def build_report(
@@ -132,7 +148,9 @@ def build_report(
         + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
         + ".",
     ]
-    html = page_html(f"oval audit: {out_dir.name}", header, summarize(table), run_tables(run_json), run_json, cards)
+    html = page_html(
+        f"oval audit: {out_dir.name}", header, summarize(table), run_tables(run_json), run_json, cards
+    )
     for asset in ("report.css", "report.js"):
         shutil.copyfile(ASSETS / asset, report_dir / asset)
     index = report_dir / "index.html"

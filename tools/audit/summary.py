@@ -1,4 +1,4 @@
-"""The report's summary tables, computed from the records themselves (run.json only adds what records lack)."""
+"""The report's summary tables, computed from the records themselves (run.json adds what they lack)."""
 
 from __future__ import annotations
 
@@ -53,7 +53,9 @@ def _pct(num: int, den: int) -> str:
 def summarize(table: pa.Table) -> list[Table]:
     """Every summary table of the report, in display order."""
     n = table.num_rows
-    col = {name: table.column(name).to_pylist() for name in ("item_id", "task", "status", "object_label", "part")}
+    col = {
+        name: table.column(name).to_pylist() for name in ("item_id", "task", "status", "object_label", "part")
+    }
     rounds = table.column("part_round").to_pylist()
     has_mask = [m is not None for m in table.column("mask").to_pylist()]
     n_grasps = [len(g) if g else 0 for g in table.column("grasps").to_pylist()]
@@ -146,7 +148,7 @@ def _grounding(table: pa.Table) -> Table:
         "Grounding (from the records)",
         ["figure", "value"],
         rows,
-        note="every prompt depends on names only, so distinct prompts grow with the vocabulary, not the images",
+        note="prompts depend on names only: distinct prompts grow with the vocabulary, not the images",
     )
 
 

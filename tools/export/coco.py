@@ -57,7 +57,9 @@ def _xywh(box: list[float] | None) -> list[float] | None:
     return [x0, y0, x1 - x0, y1 - y0]
 
 
-def coco_dataset(table: pa.Table, categories: CategoryMode | str = CategoryMode.TASK, progress: bool = False) -> dict:
+def coco_dataset(
+    table: pa.Table, categories: CategoryMode | str = CategoryMode.TASK, progress: bool = False
+) -> dict:
     """The COCO dict of a records table."""
     mode = CategoryMode(categories)
     rows = sorted(table.select(COLUMNS).to_pylist(), key=lambda r: (r["item_id"], r["task"]))
@@ -74,7 +76,9 @@ def coco_dataset(table: pa.Table, categories: CategoryMode | str = CategoryMode.
         h, w = (int(v) for v in r["mask"]["size"])
         where = f"record ({r['item_id']}, {r['task']})"
         if r["image_height"] is not None and (r["image_height"], r["image_width"]) != (h, w):
-            raise ValueError(f"{where}: mask is {w}x{h} but the image is {r['image_width']}x{r['image_height']}")
+            raise ValueError(
+                f"{where}: mask is {w}x{h} but the image is {r['image_width']}x{r['image_height']}"
+            )
         rle = _rle(r["mask"])
         area = int(mask_utils.area(rle))
         if area == 0:
@@ -90,7 +94,9 @@ def coco_dataset(table: pa.Table, categories: CategoryMode | str = CategoryMode.
                 "item_id": r["item_id"],
             }
         elif (img["height"], img["width"]) != (h, w):
-            raise ValueError(f"{where}: mask is {w}x{h}, another record of this item is {img['width']}x{img['height']}")
+            raise ValueError(
+                f"{where}: mask is {w}x{h}, another record of this item is {img['width']}x{img['height']}"
+            )
         annotations.append(
             {
                 "id": len(annotations) + 1,
@@ -126,7 +132,9 @@ def coco_dataset(table: pa.Table, categories: CategoryMode | str = CategoryMode.
     }
 
 
-def export_coco(out_dir: Path, out_path: Path, categories: CategoryMode | str = "task", progress: bool = False) -> dict:
+def export_coco(
+    out_dir: Path, out_path: Path, categories: CategoryMode | str = "task", progress: bool = False
+) -> dict:
     """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict."""
     data = coco_dataset(load_records(Path(out_dir), COLUMNS), categories, progress)
     out_path = Path(out_path)
@@ -138,10 +146,13 @@ def export_coco(out_dir: Path, out_path: Path, categories: CategoryMode | str = 
 
 
 def coco(
-    out: Annotated[Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)],
+    out: Annotated[
+        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+    ],
     output: Annotated[Path, typer.Option("-o", "--output", help="COCO json to write.", show_default=False)],
     categories: Annotated[
-        CategoryMode, typer.Option("--categories", "-c", help="Category per instance: the task or the part name.")
+        CategoryMode,
+        typer.Option("--categories", "-c", help="Category per instance: the task or the part name."),
     ] = CategoryMode.TASK,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ) -> None:

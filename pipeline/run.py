@@ -33,7 +33,7 @@ def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
         if todo:
             keep.append(i)
             tasks.append(todo)
-    table = items.take(keep)
+    table = items.take(pa.array(keep, pa.int64()))
     idx = table.schema.get_field_index("tasks")
     return table.set_column(idx, "tasks", pa.array(tasks, type=table.schema.field("tasks").type))
 

@@ -57,8 +57,21 @@ def steps(fg: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray | float]:
     r = 1 - ew[gt].mean()
     p = tpw / (EPS + tpw + fpw)
     q = 2 * r * p / (EPS + r + p)
-    return {"E": e, "Dst": dst, "IDXT": idxt, "Et": et, "EA": ea, "MIN_E_EA": min_e_ea, "B": b, "Ew": ew,
-            "TPw": tpw, "FPw": fpw, "R": r, "P": p, "Q": q}
+    return {
+        "E": e,
+        "Dst": dst,
+        "IDXT": idxt,
+        "Et": et,
+        "EA": ea,
+        "MIN_E_EA": min_e_ea,
+        "B": b,
+        "Ew": ew,
+        "TPw": tpw,
+        "FPw": fpw,
+        "R": r,
+        "P": p,
+        "Q": q,
+    }
 
 
 def wfb_reference(fg: np.ndarray, gt: np.ndarray) -> float:

@@ -56,7 +56,7 @@ def _visible(page) -> list[dict]:
 
 
 def test_report_in_chromium(tmp_path: Path, page) -> None:
-    out, rows = write_run(tmp_path, n_images=8)
+    out, rows = write_run(tmp_path, n_images=8, store=True)
     index = build_report(out, tmp_path / "report", sample=None, progress=False)
     problems: list[str] = []
     page.on(
@@ -105,6 +105,11 @@ def test_report_in_chromium(tmp_path: Path, page) -> None:
     page.fill("#f-text", "no such text anywhere")
     assert _visible(page) == [] and page.is_visible("#empty")
     page.click("#f-reset")
+
+    # A record's prompts open to show the question sent and the answer read.
+    first = page.locator("article.rec details.prompt").first
+    first.locator("summary").click()
+    assert "Your task is to" in first.inner_text()
 
     shot = tmp_path / "report.png"
     page.screenshot(path=str(shot), full_page=True)

@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from cache.store import PromptStore, make_request, new_entry
 from schemas.record import new_record, records_table
 from schemas.rle import decode_mask, encode_mask
 from tools.audit.data import RunError, load_records, load_run_json
@@ -59,11 +60,38 @@ def _grasp(mask: np.ndarray, score: float) -> dict[str, Any]:
     }
 
 
-def write_run(root: Path, n_images: int = 6) -> tuple[Path, list[dict[str, Any]]]:
-    """A run directory root/out with records in two shards, run.json and the images; returns (out, rows)."""
+def _entries(task: str) -> list[dict[str, Any]]:
+    """The prompt-store entries (object question, part question) a grounder would have stored for a task."""
+    ask_obj = f"Your task is to {task}. Which of these objects can do this task: mug, bowl"
+    ask_part = f"Your task is to {task}. Which part of the mug can do this task?"
+    part = "handle" if task == "grasp" else "inner_body"
+    out = []
+    for kind, ask, answer, names in (
+        ("objects", ask_obj, "Objects: mug\nReason: it has a handle", ["mug"]),
+        ("part", ask_part, f"Part: {part}\nReason: the {part} is the place", [part]),
+    ):
+        req = make_request("gpt-test", [{"role": "user", "content": ask}], {"temperature": 0}, None, "v1")
+        out.append(
+            new_entry(req, kind, {"task": task}, answer, names, "it is the place", {"prompt_tokens": 40})
+        )
+    return out
+
+
+def write_run(root: Path, n_images: int = 6, store: bool = False) -> tuple[Path, list[dict[str, Any]]]:
+    """A run directory root/out with records in two shards, run.json and the images; returns (out, rows).
+
+    With `store`, OUT/prompt-store holds the entries of the records' prompt keys.
+    """
     img_dir, out = root / "images", root / "out"
     img_dir.mkdir(parents=True)
     (out / "records").mkdir(parents=True)
+    entries = {task: _entries(task) for task in ("grasp", "contain")}
+    if store:
+        ps = PromptStore(out / "prompt-store")
+        for task_entries in entries.values():
+            for e in task_entries:
+                ps.put(e)
+        ps.close()
     rows: list[dict[str, Any]] = []
     for i in range(n_images):
         img, masks, box = _scene(i)
@@ -95,7 +123,7 @@ def write_run(root: Path, n_images: int = 6) -> tuple[Path, list[dict[str, Any]]
                 "grounding": "table:builtin",
                 "grasp": "antipodal",
             }
-            rec["prompt_keys"] = [f"obj-{task}", f"part-mug-{task}"]
+            rec["prompt_keys"] = [e["key"] for e in entries[task]]
             kind = (i + (task == "contain")) % 5
             if i == n_images - 1:
                 rec.update(status="bad_input", error=f"rgb file not found: {item['rgb_path']}")

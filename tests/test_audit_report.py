@@ -175,3 +175,17 @@ def test_zoom_on_a_small_object() -> None:
         np.abs(zoom.image.astype(int) - (np.array([200, 200, 200]) + overlay.MASK) // 2) <= 2, axis=2
     )
     assert tinted.sum() == pytest.approx(mask.sum() * s * s, rel=0.35)
+
+
+def test_prompts_come_from_the_prompt_store(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path, store=True)
+    html = build_report(out, tmp_path / "report", sample=None, progress=False).read_text(encoding="utf-8")
+    assert "Your task is to grasp. Which of these objects can do this task: mug, bowl" in html
+    assert escape("Part: inner_body\nReason: the inner_body is the place") in html
+    assert f"{2 * len(rows)} of {2 * len(rows)} keys found" in html
+    # Without a store the keys are still listed.
+    out2, rows2 = write_run(tmp_path / "nostore")
+    html = build_report(out2, tmp_path / "report2", sample=None, progress=False).read_text(encoding="utf-8")
+    assert rows2[0]["prompt_keys"][0] in html and "No prompt store found" in html
+    with pytest.raises(ValueError, match="prompt store not found"):
+        build_report(out2, tmp_path / "report3", store=tmp_path / "nope", progress=False)

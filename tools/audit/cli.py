@@ -37,6 +37,14 @@ def audit(
         int, typer.Option("--max-side", min=64, help="Longest side of the overlays (px).")
     ] = 640,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    store: Annotated[
+        Path | None,
+        typer.Option(
+            "--store",
+            help="Prompt store to show prompts from [default: OUT/prompt-store].",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Write a static HTML report of a run; open REPORT/index.html from disk.
 
@@ -64,6 +72,7 @@ def audit(
             task or (),
             max_side=max_side,
             progress=progress,
+            store=store,
         )
     except (RunError, ValueError) as exc:
         typer.echo(f"oval audit: {exc}", err=True)

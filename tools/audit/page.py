@@ -21,6 +21,8 @@ class Card:
     rec: dict[str, Any]
     images: list[View]  # the whole image, then (when useful) a zoom on the object
     notes: list[str]
+    # (key, prompts.entry_view or None when the store lacks it); None: no store was read
+    prompts: list[tuple[str, dict[str, Any] | None]] | None = None
 
 
 @dataclass
@@ -101,6 +103,29 @@ def _grasps(rec: dict[str, Any]) -> str:
     return _e(", ".join(parts))
 
 
+def _prompt(key: str, view: dict[str, Any] | None) -> str:
+    """One prompt-store entry: the question sent, the raw answer and what was read from it."""
+    if view is None:
+        return f'<div><code>{_e(key)}</code> <span class="muted">not in the prompt store</span></div>'
+    p, c = view["tokens"]
+    tokens = f", {p} + {c} tokens" if p is not None or c is not None else ""
+    head = f"<b>{_e(view['kind'])}</b> &middot; {_e(view['model'])}{_e(tokens)}"
+    if view["followup"]:
+        head += " &middot; after a follow-up"
+    msgs = "".join(
+        f'<div class="muted">{_e(role)}</div><pre>{_e(text)}</pre>' for role, text in view["messages"]
+    )
+    names = ", ".join(str(n) for n in view["names"])
+    return (
+        f'<details class="prompt"><summary>{head} <code class="muted">{_e(key[:12])}</code></summary>'
+        f'{msgs}<div class="muted">answer</div><pre>{_e(view["answer"])}</pre>'
+        f"<div>read: <b>{_e(names)}</b>"
+        + (f" &mdash; {_e(view['reason'])}" if view["reason"] else "")
+        + "</div>"
+        "</details>"
+    )
+
+
 def _row(dt: str, dd: str) -> str:
     return f"<dt>{dt}</dt><dd>{dd}</dd>"
 
@@ -157,7 +182,9 @@ def card_html(card: Card, anchor: str) -> str:
     if rec.get("grounding_source"):
         rows.append(_row("grounding", _e(rec["grounding_source"])))
     keys = rec.get("prompt_keys") or []
-    if keys:
+    if card.prompts:
+        rows.append(_row("prompts", "".join(_prompt(k, v) for k, v in card.prompts)))
+    elif keys:
         rows.append(_row("prompt keys", "<br>".join(f"<code>{_e(k)}</code>" for k in keys)))
     ms = rec.get("stage_ms") or {}
     if ms:

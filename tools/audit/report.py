@@ -20,6 +20,7 @@ from stages.io import load_rgb
 from tools.audit import overlay
 from tools.audit.data import load_records, load_run_json
 from tools.audit.page import Card, View, page_html
+from tools.audit.prompts import PromptLookup, entry_view, store_path
 from tools.audit.runinfo import run_tables
 from tools.audit.sample import record_key, sample_indices
 from tools.audit.summary import summarize
@@ -72,7 +73,19 @@ def _prepare_dir(report_dir: Path) -> Path:
     return img_dir
 
 
-def _render_all(rows: list[dict], img_dir: Path, max_side: int, progress: bool) -> list[tuple[str, Card]]:
+def _prompts(rec: dict, lookup: PromptLookup | None) -> list[tuple[str, dict | None]] | None:
+    if lookup is None:
+        return None
+    out = []
+    for key in rec.get("prompt_keys") or []:
+        entry = lookup.get(key)
+        out.append((key, entry_view(entry) if entry is not None else None))
+    return out
+
+
+def _render_all(
+    rows: list[dict], img_dir: Path, max_side: int, progress: bool, lookup: PromptLookup | None = None
+) -> list[tuple[str, Card]]:
     cards: list[tuple[str, Card]] = []
     cached_path: str | None = None
     cached: np.ndarray | None = None
@@ -97,7 +110,7 @@ def _render_all(rows: list[dict], img_dir: Path, max_side: int, progress: bool) 
         ):
             zoom = overlay.render(cached, rec, max_side=max_side // 2, region=region)
             views.append(_write(zoom.image, img_dir, f"{key}_zoom.jpg", "zoom"))
-        cards.append((f"r-{key}", Card(rec, views, drawn.notes)))
+        cards.append((f"r-{key}", Card(rec, views, drawn.notes, _prompts(rec, lookup))))
     return cards
 
 
@@ -115,11 +128,13 @@ def build_report(
     tasks: Sequence[str] = (),
     max_side: int = 640,
     progress: bool = True,
+    store: Path | None = None,
 ) -> Path:
     """Write the audit report of the run in `out_dir` to `report_dir`; returns the path of index.html.
 
     The summary covers every record of the run; the record list shows those matching `statuses` and
-    `tasks`, at most `sample` of them (None: all), chosen by a hash of (item_id, task).
+    `tasks`, at most `sample` of them (None: all), chosen by a hash of (item_id, task). The prompts
+    behind each record are read from `store` (default: OUT/prompt-store, when there is one).
     """
     out_dir, report_dir = Path(out_dir), Path(report_dir)
     table = load_records(out_dir)
@@ -127,8 +142,14 @@ def build_report(
     idx = select(table, sample, statuses, tasks)
     rows = table.take(pa.array(idx, pa.int64())).to_pylist() if idx else []
 
+    spath = store_path(out_dir, run_json, store)
+    lookup = PromptLookup(spath) if spath is not None else None
     img_dir = _prepare_dir(report_dir)
-    cards = _render_all(rows, img_dir, max_side, progress)
+    try:
+        cards = _render_all(rows, img_dir, max_side, progress, lookup)
+    finally:
+        if lookup is not None:
+            lookup.close()
     n_match = len(select(table, None, statuses, tasks))
     filters = ", ".join(
         part
@@ -144,6 +165,7 @@ def build_report(
         f"Showing {len(cards)} of {n_match} records"
         + (f" matching {_h(filters)}" if filters else "")
         + (" (sampled deterministically by a hash of item_id and task)." if len(cards) < n_match else "."),
+        _store_line(spath, lookup),
         f"Generated {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}"
         + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
         + ".",
@@ -162,3 +184,11 @@ def build_report(
 
 def _h(value: object) -> str:
     return escape(str(value), quote=True)
+
+
+def _store_line(path: Path | None, lookup: PromptLookup | None) -> str:
+    if path is None or lookup is None:
+        return "No prompt store found (OUT/prompt-store or --store): records list their prompt keys only."
+    total = lookup.found + lookup.missed
+    where = f"<code>{_h(path)}</code>"
+    return f"Prompts and answers from the prompt store {where}: {lookup.found} of {total} keys found."

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from collections import Counter
 from html import escape
@@ -189,3 +190,20 @@ def test_prompts_come_from_the_prompt_store(tmp_path: Path) -> None:
     assert rows2[0]["prompt_keys"][0] in html and "No prompt store found" in html
     with pytest.raises(ValueError, match="prompt store not found"):
         build_report(out2, tmp_path / "report3", store=tmp_path / "nope", progress=False)
+
+
+def test_run_json_counts_are_checked_against_the_records(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    html = build_report(out, tmp_path / "r1", progress=False).read_text(encoding="utf-8")
+    assert "differ from the records" not in html
+    run = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    run["records_by_status"]["ok"] += 3
+    run["resumed"] = True
+    (out / "run.json").write_text(json.dumps(run), encoding="utf-8")
+    html = build_report(out, tmp_path / "r1", progress=False).read_text(encoding="utf-8")
+    n_ok = sum(r["status"] == "ok" for r in rows)
+    assert f"ok {n_ok + 3} vs {n_ok}" in html
+    assert "<td>resumed</td><td>true</td>" in html
+    (out / "run.json").unlink()
+    html = build_report(out, tmp_path / "r1", progress=False).read_text(encoding="utf-8")
+    assert "no run.json" in html and 'id="run"' not in html

@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import os
 import shutil
+from collections import Counter
 from collections.abc import Sequence
 from html import escape
 from pathlib import Path
@@ -21,7 +22,7 @@ from tools.audit import overlay
 from tools.audit.data import load_records, load_run_json
 from tools.audit.page import Card, View, page_html
 from tools.audit.prompts import PromptLookup, entry_view, store_path
-from tools.audit.runinfo import run_tables
+from tools.audit.runinfo import run_tables, status_mismatch
 from tools.audit.sample import record_key, sample_indices
 from tools.audit.summary import summarize
 
@@ -170,6 +171,9 @@ def build_report(
         + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
         + ".",
     ]
+    mismatch = status_mismatch(run_json, dict(Counter(table.column("status").to_pylist())))
+    if mismatch:
+        header.append(f'<span class="error">Note: {_h(mismatch)}; the summary uses the records.</span>')
     html = page_html(
         f"oval audit: {out_dir.name}", header, summarize(table), run_tables(run_json), run_json, cards
     )

@@ -25,7 +25,13 @@ def _flatten(value: Any, prefix: str = "") -> list[list[Any]]:
     if isinstance(value, list):
         text = json.dumps(value, ensure_ascii=False)
         return [[prefix, text if len(text) <= 300 else text[:297] + "..."]]
-    return [[prefix, value if value is not None else "null"]]
+    return [[prefix, _scalar(value)]]
+
+
+def _scalar(value: Any) -> Any:
+    if value is None or isinstance(value, bool):
+        return json.dumps(value)  # null, true, false: as run.json spells them
+    return value
 
 
 def run_tables(run: dict[str, Any] | None) -> list[Table]:
@@ -33,7 +39,7 @@ def run_tables(run: dict[str, Any] | None) -> list[Table]:
     if not run:
         return []
     tables: list[Table] = []
-    scalars = [[k, v if v is not None else "null"] for k, v in run.items() if not isinstance(v, dict | list)]
+    scalars = [[k, _scalar(v)] for k, v in run.items() if not isinstance(v, dict | list)]
     lists = [row for k, v in run.items() if isinstance(v, list) for row in _flatten(v, k)]
     llm = [k for k in LLM_KEYS if isinstance(run.get(k), dict)]
     rest = [k for k, v in run.items() if isinstance(v, dict) and k not in llm]
@@ -52,3 +58,28 @@ def _table(key: str, title: str, rows: list[list[Any]]) -> Table:
         note = f"{len(rows) - MAX_ROWS} more rows in run.json"
         rows = rows[:MAX_ROWS]
     return Table(key, title, ["key", "value"], rows, note=note)
+
+
+def find_by_status(run: dict[str, Any] | None) -> dict[str, int] | None:
+    """The run's own count of records by status, wherever run.json keeps it (top level or one level down)."""
+    if not run:
+        return None
+    for holder in [run, *(v for v in run.values() if isinstance(v, dict))]:
+        for key in ("by_status", "records_by_status"):
+            value = holder.get(key)
+            if isinstance(value, dict) and all(isinstance(v, int) for v in value.values()):
+                return value
+    return None
+
+
+def status_mismatch(run: dict[str, Any] | None, on_disk: dict[str, int]) -> str:
+    """A warning when run.json's counts differ from the records on disk (a rerun, a crash, edited shards)."""
+    said = find_by_status(run)
+    if said is None or {k: v for k, v in said.items() if v} == {k: v for k, v in on_disk.items() if v}:
+        return ""
+    diff = ", ".join(
+        f"{s} {said.get(s, 0)} vs {on_disk.get(s, 0)}"
+        for s in sorted(set(said) | set(on_disk))
+        if said.get(s, 0) != on_disk.get(s, 0)
+    )
+    return f"run.json's counts by status differ from the records on disk (run.json vs records: {diff})"

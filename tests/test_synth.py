@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from schemas.vocab import UMD_CATEGORIES, UMD_INTRINSICS, UMD_SIZE
 from stages.io import load_depth, load_label, load_rgb
-from tools.synth.camera import look_at, umd_camera
+from tools.synth.camera import camera_dirs, look_at, umd_camera
 from tools.synth.render import Light, Table, render
 from tools.synth.shapes import build_tool
 from tools.synth.umd import FrameJob, build_instance, plan, render_job, splits, synth_umd
@@ -184,6 +184,18 @@ def test_depth_matches_geometry(tmp_path):
         else:
             assert centre.min() < d_mm
         assert 500 <= d_mm <= 900
+
+
+def test_rays_go_through_integer_pixel_centres():
+    cam = umd_camera(look_at((0.2, -0.1, 0.7), (0.01, 0.02, 0.0), roll=0.05))
+    rays = cam.rays()
+    fx, fy, cx, cy = UMD_INTRINSICS
+    assert rays.shape == (480, 640, 6)
+    assert np.allclose(rays[..., :3], cam.position, atol=1e-6)
+    d_cam = rays[..., 3:] @ cam.world_to_cam[:3, :3].T  # back to the camera frame
+    assert np.allclose(d_cam[..., 2], 1.0, atol=1e-5)  # t_hit is z-depth
+    assert np.allclose(d_cam[100, 200, :2], [(200 - cx) / fx, (100 - cy) / fy], atol=1e-6)
+    assert np.allclose(d_cam, camera_dirs(fx, fy, cx, cy, 640, 480), atol=1e-5)
 
 
 def test_table_only_view_depth_at_principal_point():

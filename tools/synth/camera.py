@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+import open3d as o3d
 
 from schemas.vocab import UMD_INTRINSICS, UMD_SIZE
 
@@ -32,14 +33,16 @@ class Camera:
     def rays(self) -> np.ndarray:
         """(H, W, 6) float32 origin + direction per pixel, world frame.
 
-        Directions are scaled so their camera-frame z is 1: the hit distance t *is* the z-depth. Pixel centres
-        sit at integer coordinates, as in UMD's (u - cx) / f back-projection.
+        Directions have camera-frame z = 1, so a hit distance t *is* the z-depth. Pixel centres sit at integer
+        coordinates, as in UMD's (u - cx) / f back-projection; open3d's pinhole puts them at u + 0.5, hence
+        the half-pixel shift of the centre handed to it (`camera_dirs` is the same maths in numpy).
         """
-        d_cam = camera_dirs(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
-        out = np.empty((self.height, self.width, 6), np.float32)
-        out[..., :3] = self.position.astype(np.float32)
-        out[..., 3:] = d_cam @ self.world_to_cam[:3, :3].astype(np.float32)  # R^T d for each row vector d
-        return out
+        k = self.K
+        k[0, 2] += 0.5
+        k[1, 2] += 0.5
+        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+            o3d.core.Tensor(k), o3d.core.Tensor(self.world_to_cam), self.width, self.height)
+        return rays.numpy()
 
 
 @lru_cache(maxsize=4)

@@ -14,6 +14,10 @@ import string
 from pathlib import Path
 
 import torch
+from transformers.utils import logging as hf_logging
+
+hf_logging.set_verbosity_error()
+hf_logging.disable_progress_bar()
 
 LETTERS = string.ascii_lowercase
 CLIP_PUNCT = [".", ",", "'", "-", ":", "_", "/"]
@@ -62,8 +66,21 @@ def _bert_vocab_file(root: Path) -> Path:
     return path
 
 
-def build_owlv2(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> Path:
-    """OWLv2: image 32, patch 4, hidden 32, 2 layers; text max length 16."""
+def _constant(layer: torch.nn.Module, bias: float) -> None:
+    """Make a linear/conv layer output `bias` whatever its input."""
+    with torch.no_grad():
+        layer.weight.zero_()
+        layer.bias.fill_(bias)
+
+
+def build_owlv2(
+    out_dir: Path | str, seed: int = 0, image_size: int = 32, logit_bias: float | None = None, name: str = "owlv2"
+) -> Path:
+    """OWLv2: image 32, patch 4, hidden 32, 2 layers; text max length 16.
+
+    logit_bias: None keeps the random class head; -50 makes every score ~0 (nothing detected), +50
+    every score ~1 (every patch box detected, geometry still random).
+    """
     from transformers import (
         Owlv2Config,
         Owlv2ForObjectDetection,
@@ -71,7 +88,7 @@ def build_owlv2(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> Pat
         Owlv2Processor,
     )
 
-    path = Path(out_dir) / "owlv2"
+    path = Path(out_dir) / name
     path.mkdir(parents=True, exist_ok=True)
     tok, vocab_size = _clip_tokenizer(path, max_length=16)
     torch.manual_seed(seed)
@@ -88,14 +105,21 @@ def build_owlv2(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> Pat
         projection_dim=32,
     )
     model = Owlv2ForObjectDetection(cfg).eval()
+    if logit_bias is not None:
+        _constant(model.class_head.logit_shift, logit_bias)
+        _constant(model.class_head.logit_scale, 0.0)  # scale = elu(0) + 1 = 1
     improc = Owlv2ImageProcessorPil(size={"height": image_size, "width": image_size})
     Owlv2Processor(image_processor=improc, tokenizer=tok).save_pretrained(path)
     model.save_pretrained(path)
     return path
 
 
-def build_grounding_dino(out_dir: Path | str, seed: int = 0) -> Path:
-    """Grounding DINO: Swin embed 8, d_model 32, 2 encoder/decoder layers, 10 queries, text 32 tokens."""
+def build_grounding_dino(out_dir: Path | str, seed: int = 0, flat: bool = False, name: str = "grounding-dino") -> Path:
+    """Grounding DINO: Swin embed 8, d_model 32, 2 encoder/decoder layers, 10 queries, text 32 tokens.
+
+    flat: zero the decoder's last layer norm, so every query's hidden state is 0 and every token
+    logit is exactly 0: all scores are 0.5 (boxes still random).
+    """
     from transformers import (
         BertTokenizer,
         GroundingDinoConfig,
@@ -105,7 +129,7 @@ def build_grounding_dino(out_dir: Path | str, seed: int = 0) -> Path:
         SwinConfig,
     )
 
-    path = Path(out_dir) / "grounding-dino"
+    path = Path(out_dir) / name
     path.mkdir(parents=True, exist_ok=True)
     vocab_file = _bert_vocab_file(path)
     vocab = {t: i for i, t in enumerate(vocab_file.read_text().splitlines())}
@@ -126,13 +150,17 @@ def build_grounding_dino(out_dir: Path | str, seed: int = 0) -> Path:
         ),
     )
     model = GroundingDinoForObjectDetection(cfg).eval()
+    if flat:
+        with torch.no_grad():
+            model.model.decoder.layer_norm.weight.zero_()
+            model.model.decoder.layer_norm.bias.zero_()
     improc = GroundingDinoImageProcessorPil(size={"shortest_edge": 96, "longest_edge": 128})
     GroundingDinoProcessor(image_processor=improc, tokenizer=tok).save_pretrained(path)
     model.save_pretrained(path)
     return path
 
 
-def build_sam(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> Path:
+def build_sam(out_dir: Path | str, seed: int = 0, image_size: int = 32, name: str = "sam") -> Path:
     """SAM: image 32, patch 4, hidden 32, 2 layers; images resized to a 32-px longest edge."""
     from transformers import (
         SamConfig,
@@ -144,7 +172,7 @@ def build_sam(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> Path:
         SamVisionConfig,
     )
 
-    path = Path(out_dir) / "sam"
+    path = Path(out_dir) / name
     path.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     cfg = SamConfig(
@@ -171,8 +199,14 @@ def build_sam(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> Path:
     return path
 
 
-def build_clipseg(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> Path:
-    """CLIPSeg: image 32, patch 4, hidden 32, 2 layers, reduce dim 16."""
+def build_clipseg(
+    out_dir: Path | str, seed: int = 0, image_size: int = 32, logit_bias: float | None = None, name: str = "clipseg"
+) -> Path:
+    """CLIPSeg: image 32, patch 4, hidden 32, 2 layers, reduce dim 16.
+
+    logit_bias: None keeps the random decoder; otherwise every pixel's logit is this constant
+    (-50: empty heatmap, +50: everything is foreground).
+    """
     from transformers import (
         CLIPSegConfig,
         CLIPSegForImageSegmentation,
@@ -180,7 +214,7 @@ def build_clipseg(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> P
         ViTImageProcessorPil,
     )
 
-    path = Path(out_dir) / "clipseg"
+    path = Path(out_dir) / name
     path.mkdir(parents=True, exist_ok=True)
     tok, vocab_size = _clip_tokenizer(path, max_length=16)
     torch.manual_seed(seed)
@@ -198,6 +232,9 @@ def build_clipseg(out_dir: Path | str, seed: int = 0, image_size: int = 32) -> P
         decoder_intermediate_size=32,
     )
     model = CLIPSegForImageSegmentation(cfg).eval()
+    if logit_bias is not None:
+        conv = model.decoder.transposed_convolution
+        _constant(conv[-1] if isinstance(conv, torch.nn.Sequential) else conv, logit_bias)
     improc = ViTImageProcessorPil(size={"height": image_size, "width": image_size})
     CLIPSegProcessor(image_processor=improc, tokenizer=tok).save_pretrained(path)
     model.save_pretrained(path)

@@ -1,0 +1,74 @@
+"""Audit and COCO export of a real run: synthesized UMD frames labelled by the pipeline under local Ray."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pycocotools.coco import COCO
+
+from pipeline.config import load_config
+from pipeline.records import read_records
+from pipeline.run import label
+from schemas.rle import decode_mask
+from tests.helpers.umd_data import gt_mask, make_umd
+from tools.audit import build_report
+from tools.export.coco import export_coco
+
+OFFLINE = {
+    "detector": {"backend": "gt"},
+    "segmenter": {"backend": "gt"},
+    "grounding": {"backend": "table:builtin"},
+    "grasp": {"backend": "antipodal"},
+    "run": {"batch_size": 4, "progress": False},
+}
+
+
+@pytest.fixture(scope="module")
+def run_dir(ray_local, tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("audit-run")
+    _, manifest = make_umd(folder, scenes=3, seed=11)
+    out = folder / "out"
+    label(manifest, out, load_config(None, OFFLINE))
+    return out
+
+
+def test_report_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:
+    records = read_records(run_dir).to_pylist()
+    index = build_report(run_dir, tmp_path / "report", sample=None, progress=False)
+    html = index.read_text(encoding="utf-8")
+    assert len(re.findall(r'<article class="rec"', html)) == len(records) > 0
+    srcs = re.findall(r'<img src="(img/[^"]+)"', html)
+    assert len(srcs) >= len(records)
+    for src in srcs:
+        img = cv2.imread(str(index.parent / src))
+        assert img is not None and min(img.shape[:2]) > 0
+    # Synthesized tools are small in a 640x480 frame: their records get a zoom view.
+    assert any(s.endswith("_zoom.jpg") for s in srcs)
+    for status, n in Counter(r["status"] for r in records).items():
+        assert re.search(rf'data-filter="status={status}">{status}</a></td><td class="num">{n}</td>', html)
+    n_grasps = sum(len(r["grasps"] or []) for r in records)
+    assert f'<td>grasps</td><td class="num">{n_grasps}</td>' in html
+    assert "run.json" in html and "hand-written" in html
+
+
+def test_coco_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:
+    records = read_records(run_dir).to_pylist()
+    path = tmp_path / "coco.json"
+    export_coco(run_dir, path)
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco = COCO(str(path))
+    by_key = {(r["item_id"], r["task"]): r for r in records}
+    anns = coco.loadAnns(coco.getAnnIds())
+    assert len(anns) == sum(r["mask"] is not None for r in records) > 0
+    for ann in anns:
+        rec = by_key[(coco.loadImgs(ann["image_id"])[0]["item_id"], ann["task"])]
+        got = coco.annToMask(ann).astype(bool)
+        assert np.array_equal(got, decode_mask(rec["mask"]))
+        assert np.array_equal(got, gt_mask(rec["label_path"], rec["task"]))  # the gt segmenter's mask

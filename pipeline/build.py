@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from stages.segment.base import SEGMENTERS
 from stages.segment.stage import SegmentStage
 
 PROMPT_STORE_DIR = "prompt-store"
+_SECTION_OF = {"detect": "detector", "ground": "grounding", "segment": "segmenter", "grasp": "grasp"}
 
 
 def stage_names(config: RunConfig) -> list[str]:
@@ -67,6 +69,16 @@ def build_stage(name: str, config: RunConfig, out: Path, grounder: Grounder | No
 def validate_backends(config: RunConfig, out: Path) -> dict[str, Any]:
     """Construct every stage once in the driver so a bad spec or option fails before Ray starts.
 
-    Returns each stage's declared resources (construction is cheap: no model loads).
+    Returns each stage's declared resources (construction is cheap: no model loads), with the batch size
+    of its config section (`batch_size = N` in [detector], [segmenter], [grounding] or [grasp]) if set.
     """
-    return {name: build_stage(name, config, out).resources for name in stage_names(config)}
+    out_res = {}
+    for name in stage_names(config):
+        res = build_stage(name, config, out).resources
+        size = getattr(config, _SECTION_OF[name]).options.get("batch_size")
+        if size is not None:
+            if not isinstance(size, int) or isinstance(size, bool) or size < 1:
+                raise SpecError(f"[{_SECTION_OF[name]}] batch_size: expected a positive integer, got {size!r}")
+            res = replace(res, batch_size=size)
+        out_res[name] = res
+    return out_res

@@ -102,6 +102,7 @@ class TableGrounder:
 @GROUNDERS.register("table")
 def make(arg: str, **options: Any) -> TableGrounder:
     options.pop("default_store", None)
+    options.pop("batch_size", None)  # read by the pipeline, not the backend
     if options:
         raise SpecError(f"[grounding] unknown key {sorted(options)[0]!r} for the table grounder")
     return TableGrounder(f"table:{arg or BUILTIN}", arg or BUILTIN)

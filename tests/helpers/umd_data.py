@@ -32,10 +32,10 @@ def gt_mask(label_path: str, task: str) -> np.ndarray:
     return load_label(label_path) == UMD_AFFORDANCE_IDS[task]
 
 
-def run_oval(args: list[str], env: dict[str, str] | None = None, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
+def run_oval(args: list[str], env: dict[str, str] | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
     full_env = {**os.environ, **(env or {})}
     return subprocess.run(
-        [*OVAL, *args], cwd=ROOT, env=full_env, capture_output=True, text=True, timeout=timeout, **kw
+        [*OVAL, *args], cwd=ROOT, env=full_env, capture_output=True, text=True, timeout=timeout
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import time
@@ -19,6 +20,7 @@ from tools.synth.camera import camera_dirs, look_at, umd_camera
 from tools.synth.render import Light, Table, render
 from tools.synth.shapes import build_tool
 from tools.synth.umd import FrameJob, build_instance, plan, render_job, splits, synth_umd
+from tools.synth.writer import mat_bytes
 
 NAMED = ["mug", "cup", "bowl", "knife", "spoon", "hammer", "turner", "trowel"]
 SUFFIXES = ("rgb.jpg", "depth.png", "label.mat", "label_rank.mat")
@@ -115,7 +117,7 @@ def test_build_tool_rejects_unknown_category():
 def test_same_seed_same_bytes_even_at_another_time(tmp_path, monkeypatch):
     a = tmp_path / "a"
     synth_umd(a, 3, seed=5, categories=["mug", "knife", "turner"])
-    # scipy stamps time.asctime() into MAT headers: a different clock must not change the files
+    # MAT headers usually carry the write time (scipy's savemat does): a different clock changes nothing
     monkeypatch.setattr(time, "asctime", lambda *args: "Thu Jan  1 00:00:00 1970")
     b = tmp_path / "b"
     synth_umd(b, 3, seed=5, categories=["mug", "knife", "turner"])
@@ -123,6 +125,23 @@ def test_same_seed_same_bytes_even_at_another_time(tmp_path, monkeypatch):
     assert fa.keys() == fb.keys() and len(fa) == 3 * 4 + 3
     for name in fa:
         assert fa[name] == fb[name], name
+
+
+def test_workers_write_the_same_files(tmp_path):
+    synth_umd(tmp_path / "serial", 4, seed=2, categories=["saw", "ladle"])
+    synth_umd(tmp_path / "pool", 4, seed=2, categories=["saw", "ladle"], workers=2)
+    assert _files(tmp_path / "serial") == _files(tmp_path / "pool")
+
+
+def test_mat_writer_round_trips_through_scipy():
+    rng = np.random.default_rng(0)
+    for arr in (rng.integers(0, 8, (5, 7), dtype=np.uint8), rng.integers(0, 2, (4, 3, 7), dtype=np.uint8)):
+        data = mat_bytes({"gt_label": arr})
+        assert data[:116].rstrip().endswith(b"oval synth umd")
+        back = loadmat(io.BytesIO(data))["gt_label"]
+        assert back.dtype == np.uint8 and np.array_equal(back, arr)
+    with pytest.raises(TypeError, match="uint8"):
+        mat_bytes({"gt_label": np.zeros((2, 2))})
 
 
 def test_different_seeds_differ(tmp_path):

@@ -20,6 +20,9 @@ def umd(
                                             help="Comma-separated UMD categories (default: all 17).")] = "",
     depth_noise: Annotated[bool, typer.Option("--depth-noise/--no-depth-noise",
                                               help="Kinect-like axial depth noise.")] = True,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1,
+                                         help="Render in this many processes (same files; pays off for "
+                                              "hundreds of frames on an idle machine).")] = 1,
 ) -> None:
     """Procedural tools with part-affordance labels, ray-cast at UMD's intrinsics, in UMD's file layout."""
     from tools.synth.umd import ProgressPrinter, resolve_categories, synth_umd
@@ -28,7 +31,8 @@ def umd(
         cats = resolve_categories(categories.split(",")) if categories.strip() else None
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--categories") from exc
-    paths = synth_umd(out, scenes, seed, cats, depth_noise=depth_noise, progress=ProgressPrinter())
+    paths = synth_umd(out, scenes, seed, cats, depth_noise=depth_noise, workers=workers,
+                      progress=ProgressPrinter())
     dirs = sorted({p.parent.name for p in paths})
     typer.echo(f"wrote {len(paths)} frames in {len(dirs)} tool dirs under {out / 'tools'}; "
                f"splits: {out / 'category_split.txt'}, {out / 'novel_split.txt'}")

@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -66,19 +69,30 @@ def _rng(seed: int, tool_dir: str, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, key, index]))
 
 
-def build_instance(seed: int, category: str, instance: int) -> list[Part]:
-    """The tool of dir `<category>_<instance:02d>` under `seed` (same every frame)."""
-    return build_tool(category, _rng(seed, f"{category}_{instance:02d}", 0))
+@lru_cache(maxsize=64)
+def build_instance(seed: int, category: str, instance: int) -> tuple[Part, ...]:
+    """The tool of dir `<category>_<instance:02d>` under `seed` (the same in every frame, cached)."""
+    return tuple(build_tool(category, _rng(seed, f"{category}_{instance:02d}", 0)))
 
 
-def render_job(seed: int, job: FrameJob, tool: list[Part] | None = None,
-               depth_noise: bool = True) -> tuple[Rendered, FrameScene]:
-    """Render one frame; `tool` may be passed in to reuse the instance across frames."""
-    if tool is None:
-        tool = build_instance(seed, job.category, job.instance)
+def render_job(seed: int, job: FrameJob, depth_noise: bool = True,
+               nthreads: int = 0) -> tuple[Rendered, FrameScene]:
+    """Render one frame (arrays in memory, nothing written)."""
+    tool = list(build_instance(seed, job.category, job.instance))
     rng = _rng(seed, job.tool_dir, job.frame)
     scene = sample_scene(tool, rng)
-    return render(scene.parts, scene.table, scene.camera, scene.light, rng, depth_noise=depth_noise), scene
+    return render(scene.parts, scene.table, scene.camera, scene.light, rng, depth_noise=depth_noise,
+                  nthreads=nthreads), scene
+
+
+def write_job(out: Path, seed: int, job: FrameJob, depth_noise: bool = True, nthreads: int = 0) -> str:
+    """Render and write one frame; return its synth_meta.jsonl line."""
+    frame, scene = render_job(seed, job, depth_noise=depth_noise, nthreads=nthreads)
+    paths = frame_paths(out / "tools", job.tool_dir, job.frame)
+    write_frame(paths, frame.rgb, frame.depth_mm, frame.label)
+    meta = {"rgb": paths["rgb"].relative_to(out).as_posix(), "tool_dir": job.tool_dir,
+            "category": job.category, "frame": job.frame, "seed": seed, **scene.meta()}
+    return json.dumps(meta, sort_keys=True) + "\n"
 
 
 def splits(tool_dirs: Iterable[str], categories: list[str]) -> tuple[list[tuple[str, int]], list[tuple[str, int]]]:
@@ -97,35 +111,38 @@ def splits(tool_dirs: Iterable[str], categories: list[str]) -> tuple[list[tuple[
 
 
 def synth_umd(out: Path, scenes: int, seed: int, categories: list[str] | None = None, *,
-              depth_noise: bool = True,
+              depth_noise: bool = True, workers: int = 1,
               progress: Callable[[int, int, Path], None] | None = None) -> list[Path]:
     """Write `scenes` frames under `out` in the UMD layout; return their rgb paths in plan order.
 
     Also writes `out/category_split.txt`, `out/novel_split.txt` (the tool dirs written by this call) and
     `out/synth_meta.jsonl` (per frame: camera K and world_to_cam, camera distance, tool pose, table z = 0).
+    `workers` > 1 renders in that many processes (one ray-casting thread each); the files are the same.
     """
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     cats = resolve_categories(categories)
     jobs = plan(scenes, cats)
     out.mkdir(parents=True, exist_ok=True)
-    tools: dict[str, list[Part]] = {}
-    written: list[Path] = []
+    written = [frame_paths(out / "tools", j.tool_dir, j.frame)["rgb"] for j in jobs]
     meta_lines: list[str] = []
-    for k, job in enumerate(jobs):
-        tool = tools.get(job.tool_dir)
-        if tool is None:
-            tool = tools[job.tool_dir] = build_instance(seed, job.category, job.instance)
-        frame, scene = render_job(seed, job, tool, depth_noise=depth_noise)
-        paths = frame_paths(out / "tools", job.tool_dir, job.frame)
-        write_frame(paths, frame.rgb, frame.depth_mm, frame.label)
-        written.append(paths["rgb"])
-        meta = {"rgb": paths["rgb"].relative_to(out).as_posix(), "tool_dir": job.tool_dir,
-                "category": job.category, "frame": job.frame, "seed": seed, **scene.meta()}
-        meta_lines.append(json.dumps(meta, sort_keys=True) + "\n")
-        if progress is not None:
-            progress(k + 1, len(jobs), paths["rgb"])
+    if workers == 1 or len(jobs) < 2:
+        for k, job in enumerate(jobs):
+            meta_lines.append(write_job(out, seed, job, depth_noise))
+            if progress is not None:
+                progress(k + 1, len(jobs), written[k])
+    else:
+        ctx = multiprocessing.get_context("spawn")  # a clean process: no forked open3d/TBB thread state
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+            results = pool.map(write_job, [out] * len(jobs), [seed] * len(jobs), jobs,
+                               [depth_noise] * len(jobs), [1] * len(jobs), chunksize=4)
+            for k, line in enumerate(results):
+                meta_lines.append(line)
+                if progress is not None:
+                    progress(k + 1, len(jobs), written[k])
     cat, nov = splits((j.tool_dir for j in jobs), cats)
     write_split(out / "category_split.txt", cat)
     write_split(out / "novel_split.txt", nov)

@@ -2,29 +2,52 @@
 
 from __future__ import annotations
 
-import io
 import os
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.io import savemat
 
 from schemas.vocab import UMD_AFFORDANCES
 
-# scipy stamps `time.asctime()` into the 116-byte MAT header; a fixed text keeps files reproducible.
 _MAT_HEADER = b"MATLAB 5.0 MAT-file, written by oval synth umd".ljust(116, b" ")
 JPEG_QUALITY = 95
 N_AFFORDANCES = len(UMD_AFFORDANCES)  # 7
+# MAT v5 element types and the uint8 array class.
+_MI_INT8, _MI_UINT8, _MI_INT32, _MI_UINT32, _MI_MATRIX, _MI_COMPRESSED = 1, 2, 5, 6, 14, 15
+_MX_UINT8_CLASS = 9
 
 
-def mat_bytes(variables: dict[str, np.ndarray]) -> bytes:
-    """A compressed MAT v5 file with a fixed header (identical input -> identical bytes)."""
-    buf = io.BytesIO()
-    savemat(buf, variables, do_compression=True, format="5")
-    data = bytearray(buf.getvalue())
-    data[:116] = _MAT_HEADER
-    return bytes(data)
+def _element(mtype: int, payload: bytes) -> bytes:
+    """A tagged data element, padded to 8 bytes."""
+    return struct.pack("<II", mtype, len(payload)) + payload + b"\0" * (-len(payload) % 8)
+
+
+def mat_bytes(variables: dict[str, np.ndarray], level: int = 1) -> bytes:
+    """A MAT v5 file of uint8 arrays, each zlib-compressed at `level`.
+
+    Written here rather than by scipy's savemat for two reasons: savemat stamps the wall-clock time into
+    the header (the same frame must give the same bytes), and it always compresses at zlib's default
+    level, the slowest part of writing a frame; level 1 writes both label files about 2x faster
+    (tools/bench/bench_synth.py), at ~13 KiB instead of ~4 KiB a frame.
+    scipy.io.loadmat and MATLAB read the result (tests check the round trip).
+    """
+    out = [_MAT_HEADER, b"\0" * 8, struct.pack("<H", 0x0100), b"IM"]
+    for name, arr in variables.items():
+        a = np.asarray(arr)
+        if a.dtype != np.uint8:
+            raise TypeError(f"mat_bytes writes uint8 arrays only; {name} is {a.dtype}")
+        a2 = a.reshape(a.shape + (1,) * (2 - a.ndim)) if a.ndim < 2 else a
+        body = (_element(_MI_UINT32, struct.pack("<II", _MX_UINT8_CLASS, 0))
+                + _element(_MI_INT32, struct.pack(f"<{a2.ndim}i", *a2.shape))
+                + _element(_MI_INT8, name.encode("ascii"))
+                + _element(_MI_UINT8, a2.tobytes(order="F")))
+        matrix = struct.pack("<II", _MI_MATRIX, len(body)) + body
+        packed = zlib.compress(matrix, level)
+        out.append(struct.pack("<II", _MI_COMPRESSED, len(packed)) + packed)
+    return b"".join(out)
 
 
 def rank_from_label(label: np.ndarray) -> np.ndarray:

@@ -1,8 +1,9 @@
 """`sam:<hub id or path>`: SAM prompted with the box a detector finds for "<object> <part>".
 
-For each request the part detector (`part_detector` in [segmenter], by default the run's detector)
-looks for the phrase inside the object's box (cropped with a margin, so a small part gets the
-detector's full input resolution); its best box, clipped to the object, prompts SAM (one mask per box).
+For each request the part detector (`part_detector` in [segmenter], by default the run's detector
+with the run's [detector] options) looks for the phrase inside the object's box (cropped with a
+margin, so a small part gets the detector's full input resolution); its best box, clipped to the
+object, prompts SAM (one mask per box).
 No box, or an empty mask, is "no mask". Image embeddings are computed once per image and kept in a
 small LRU keyed by the image path, so the re-prompt loop's later rounds only run SAM's mask decoder.
 The mask score is the part box's detection score x SAM's predicted IoU.
@@ -55,6 +56,7 @@ class SamSegmenter(HFBackend):
     OPTIONS: dict[str, Any] = {
         "part_detector": None,  # detector spec for the part box; None = the run's detector
         "run_detector": None,  # set by the pipeline: the run's [detector] spec
+        "run_detector_options": None,  # set by the pipeline: the run's [detector] options (used with run_detector)
         "part_threshold": None,  # the part detector's threshold; None = that detector's default
         "crop_margin": 0.1,  # object-box crop margin for the part detector (fraction of the box size)
         "mask_threshold": 0.0,  # on SAM's mask logits
@@ -81,7 +83,12 @@ class SamSegmenter(HFBackend):
         check_range("segmenter", "crop_margin", o["crop_margin"], 0.0, 10.0)
         if o["min_pixels"] < 1 or o["embedding_cache"] < 0:
             raise SpecError("[segmenter] min_pixels must be >= 1 and embedding_cache >= 0")
-        det_opts: dict[str, Any] = {"device": o["device"]}
+        inherited = o["run_detector_options"] if not o["part_detector"] else None
+        if inherited is not None and not isinstance(inherited, dict):
+            raise SpecError(f"[segmenter] run_detector_options = {inherited!r}: expected a table")
+        # The part detector runs inside the segmenter's worker: it follows the segmenter's device.
+        det_opts: dict[str, Any] = {**(inherited or {}), "device": o["device"]}
+        det_opts.pop("batch_size", None)
         if o["part_threshold"] is not None:
             det_opts["threshold"] = float(o["part_threshold"])
         self.part_detector_spec = spec

@@ -1,10 +1,12 @@
-"""`vlpart:CONFIG,WEIGHTS`: the paper's part segmenter (VLPart on detectron2), where it is installed.
+"""`vlpart:CONFIG,WEIGHTS`: the paper's model (VLPart on detectron2) as segmenter and detector, where installed.
 
 detectron2 is not on PyPI, so this backend only constructs when both `detectron2` and `vlpart` import;
 otherwise the spec fails at once saying what to install. The vocabulary is the one phrase per request,
 encoded as VLPart's demo does ("a " + "mug:handle".replace(":", " ")) with VLPart's own CLIP text
 encoder; text embeddings are cached per phrase. The best-scoring instance mask inside the object's box
-is the part. This path follows VLPart's demo code and was not run here (no detectron2 on this machine).
+is the part. As a detector (the paper detected objects with VLPart too) the vocabulary is the item's
+object names. This path follows VLPart's demo code and was not run here (no detectron2 on this machine).
+The detector registers when this module is imported (DETECTORS.register_lazy("vlpart", this module)).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from stages.base import Resources
+from stages.detect.base import DETECTORS, Detections, DetectRequest
 from stages.errors import SpecError
 from stages.hf import check_options, check_range
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest
@@ -24,9 +27,9 @@ from stages.segment.sam3 import pick_instance
 INSTALL_HINT = (
     "vlpart needs detectron2 and VLPart, which are not on PyPI: "
     "pip install 'git+https://github.com/facebookresearch/detectron2.git' and "
-    "git clone https://github.com/facebookresearch/VLPart (put the clone on PYTHONPATH so `import vlpart` works); "
-    "or use sam:<id>, clipseg:<id> or sam3:<id>"
+    "git clone https://github.com/facebookresearch/VLPart (put the clone on PYTHONPATH so `import vlpart` works)"
 )
+ALTERNATIVES = {"segmenter": "sam:<id>, clipseg:<id> or sam3:<id>", "detector": "owlv2:<id> or grounding-dino:<id>"}
 
 OPTIONS: dict[str, Any] = {"threshold": 0.5, "device": "auto", "num_cpus": 1.0, "batch_size": 1, "min_pixels": 1}
 
@@ -47,13 +50,18 @@ def parse_arg(arg: str) -> tuple[Path, Path]:
     return config, weights
 
 
-class VLPartSegmenter:
-    def __init__(self, arg: str, **options: Any):
+class _VLPart:
+    """One VLPart predictor (detectron2 DefaultPredictor) whose vocabulary is swapped per call."""
+
+    def __init__(self, section: str, arg: str, options: dict[str, Any]):
         missing = vlpart_missing()
         if missing:
-            raise SpecError(f"[segmenter] {', '.join(missing)} not importable. {INSTALL_HINT}")
-        self.opts = check_options("segmenter", "vlpart", options, OPTIONS, ignore=("run_detector",))
-        check_range("segmenter", "threshold", self.opts["threshold"], 0.0, 1.0)
+            raise SpecError(f"[{section}] {', '.join(missing)} not importable. {INSTALL_HINT}; "
+                            f"or use {ALTERNATIVES[section]}")
+        self.section = section
+        self.opts = check_options(section, "vlpart", options, OPTIONS, ignore=("run_detector",))
+        check_range(section, "threshold", self.opts["threshold"], 0.0, 1.0)
+        self.threshold = float(self.opts["threshold"])
         self.config_path, self.weights_path = parse_arg(arg)
         self.spec = f"vlpart:{arg}"
         dev = str(self.opts["device"])
@@ -61,8 +69,8 @@ class VLPartSegmenter:
                                    num_gpus=1.0 if dev.startswith("cuda") else 0.0,
                                    batch_size=int(self.opts["batch_size"]))
         self.device: str | None = None
-        self._predictor = None
-        self._embeddings: dict[str, Any] = {}
+        self._predictor: Any = None
+        self._embeddings: dict[tuple[str, ...], Any] = {}
 
     def setup(self) -> None:
         if self._predictor is not None:
@@ -71,6 +79,7 @@ class VLPartSegmenter:
         from detectron2.config import get_cfg
         from detectron2.engine.defaults import DefaultPredictor
         from vlpart.config import add_vlpart_config
+        from vlpart.modeling.text_encoder.text_encoder import build_text_encoder
 
         dev = str(self.opts["device"])
         self.device = ("cuda" if torch.cuda.is_available() else "cpu") if dev == "auto" else dev
@@ -79,39 +88,50 @@ class VLPartSegmenter:
         cfg.merge_from_file(str(self.config_path))
         cfg.MODEL.WEIGHTS = str(self.weights_path)
         cfg.MODEL.DEVICE = self.device
-        cfg.MODEL.ROI_HEADS.SCORE_THRESH_TEST = float(self.opts["threshold"])
+        cfg.MODEL.ROI_HEADS.SCORE_THRESH_TEST = self.threshold
         cfg.freeze()
         self._predictor = DefaultPredictor(cfg)
-        from vlpart.modeling.text_encoder.text_encoder import build_text_encoder
-
         self._text_encoder = build_text_encoder(pretrain=True).eval()
 
-    def _classifier(self, name: str) -> Any:
-        """D x 2 zero-shot weights for one phrase (+ the background column), as VLPart's demo builds them."""
+    def _classifier(self, names: tuple[str, ...]) -> Any:
+        """D x (C + 1) zero-shot weights (+ the background column), as VLPart's demo builds them."""
         import torch
         from torch.nn import functional as F
 
-        if name not in self._embeddings:
+        if names not in self._embeddings:
+            texts = ["a " + n.lower().replace(":", " ") for n in names]
             with torch.no_grad():
-                emb = self._text_encoder(["a " + name.lower().replace(":", " ")]).detach().permute(1, 0)
+                emb = self._text_encoder(texts).detach().permute(1, 0)
             w = torch.cat([emb, emb.new_zeros((emb.shape[0], 1))], dim=1)
-            self._embeddings[name] = F.normalize(w, p=2, dim=0).to(self._predictor.model.device)
-        return self._embeddings[name]
+            self._embeddings[names] = F.normalize(w, p=2, dim=0).to(self._predictor.model.device)
+        return self._embeddings[names]
 
-    def _set_vocabulary(self, weights: Any) -> None:
+    def predict(self, image: np.ndarray, names: list[str]) -> Any:
+        """detectron2 Instances (on CPU) for an RGB image and a vocabulary."""
         import torch
 
+        self.setup()
+        weights = self._classifier(tuple(names))
         heads = self._predictor.model.roi_heads.box_predictor  # a ModuleList for cascade heads
         for head in heads if isinstance(heads, torch.nn.ModuleList) else [heads]:
             head.cls_score.zs_weight_inference = weights
+        return self._predictor(np.ascontiguousarray(image[:, :, ::-1]))["instances"].to("cpu")
+
+    def info(self) -> dict[str, Any]:
+        return {"spec": self.spec, "backend": "vlpart", "config": str(self.config_path.resolve()),
+                "checkpoint": str(self.weights_path.resolve()), "threshold": self.threshold,
+                "device": self.device or str(self.opts["device"])}
+
+
+class VLPartSegmenter(_VLPart):
+    def __init__(self, arg: str, **options: Any):
+        super().__init__("segmenter", arg, options)
 
     def segment(self, requests: list[PartRequest]) -> list[PartMask | None]:
-        self.setup()
         out: list[PartMask | None] = []
         for req in requests:
             name = f"{req.object_name}:{req.part_name}" if req.object_name else req.part_name
-            self._set_vocabulary(self._classifier(name))
-            pred = self._predictor(np.ascontiguousarray(req.image[:, :, ::-1]))["instances"].to("cpu")
+            pred = self.predict(req.image, [name])
             if len(pred) == 0 or not pred.has("pred_masks"):
                 out.append(None)
                 continue
@@ -120,12 +140,37 @@ class VLPartSegmenter:
             out.append(None if hit is None else PartMask(*hit))
         return out
 
-    def info(self) -> dict[str, Any]:
-        return {"spec": self.spec, "backend": "vlpart", "config": str(self.config_path.resolve()),
-                "checkpoint": str(self.weights_path.resolve()), "threshold": self.opts["threshold"],
-                "device": self.device or str(self.opts["device"])}
+
+class VLPartDetector(_VLPart):
+    """Objects from the same model (registered as a detector when this module is imported)."""
+
+    def __init__(self, arg: str, **options: Any):
+        nms_iou = options.pop("nms_iou", 0.5)
+        super().__init__("detector", arg, options)
+        if not isinstance(nms_iou, (int, float)) or isinstance(nms_iou, bool):
+            raise SpecError(f"[detector] nms_iou = {nms_iou!r}: expected a number")
+        check_range("detector", "nms_iou", float(nms_iou), 0.0, 1.0)
+        self.nms_iou = float(nms_iou)
+
+    def detect(self, requests: list[DetectRequest]) -> list[Detections]:
+        out = []
+        for req in requests:
+            if not req.names:
+                out.append(Detections())
+                continue
+            pred = self.predict(req.image, list(req.names))
+            dets = Detections(pred.pred_boxes.tensor.numpy(), pred.scores.numpy(),
+                              [req.names[int(c)] for c in pred.pred_classes.numpy()])
+            h, w = req.image.shape[:2]
+            out.append(dets.above(self.threshold).clip(h, w).nms_per_label(self.nms_iou))
+        return out
 
 
 @SEGMENTERS.register("vlpart")
 def make(arg: str, **options: Any) -> VLPartSegmenter:
     return VLPartSegmenter(arg, **options)
+
+
+@DETECTORS.register("vlpart")
+def make_detector(arg: str, **options: Any) -> VLPartDetector:
+    return VLPartDetector(arg, **options)

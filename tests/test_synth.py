@@ -273,3 +273,19 @@ def test_cli(tmp_path):
     assert sorted(p.name for p in (out / "tools").iterdir()) == ["knife_01", "knife_02"]
     bad = runner.invoke(app, ["synth", "umd", str(tmp_path / "x"), "--categories", "knife,spork"])
     assert bad.exit_code != 0 and "spork" in bad.output
+
+
+def test_umd_manifest_reader_reads_it(small):
+    from manifests.umd import build_umd_manifest
+
+    out, rgbs = small
+    table = build_umd_manifest(out, split="category").to_pylist()
+    assert sorted(r["rgb_path"] for r in table) == sorted(str(p) for p in rgbs)
+    for row in table:
+        category = Path(row["rgb_path"]).parent.name.rsplit("_", 1)[0]
+        assert row["objects"] == [category]
+        assert list(row["intrinsics"]) == list(UMD_INTRINSICS)
+        assert Path(row["depth_path"]).is_file() and Path(row["label_path"]).is_file()
+        assert row["split"] == ("train" if "_01_" in Path(row["rgb_path"]).name else "test")
+    novel_test = build_umd_manifest(out, split="novel", subset="test").to_pylist()
+    assert [Path(r["rgb_path"]).parent.name for r in novel_test] == ["spoon_02"]

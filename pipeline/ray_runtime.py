@@ -43,6 +43,14 @@ def connect(address: str = "", num_cpus: int | None = None) -> float:
     return time.perf_counter() - start
 
 
+def cluster_info() -> dict[str, object]:
+    """Which Ray the run used: recorded in run.json."""
+    import ray
+
+    ctx = ray.get_runtime_context()
+    return {"gcs_address": ctx.gcs_address, "nodes": len(ray.nodes()), "cpus": ray.cluster_resources().get("CPU")}
+
+
 def quiet_ray_data() -> None:
     """The run draws its own progress bar; Ray Data's bars and advisory warnings would bury it."""
     import ray

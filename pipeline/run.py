@@ -65,7 +65,7 @@ def label(
     n_records = sum(len(t) for t in todo.column("tasks").to_pylist())
 
     from pipeline.plan import build_dataset, record_batches
-    from pipeline.ray_runtime import connect
+    from pipeline.ray_runtime import cluster_info, connect
 
     started = datetime.now(UTC)
     t0 = time.perf_counter()
@@ -88,6 +88,7 @@ def label(
         "finished": datetime.now(UTC).isoformat(),
         "resumed": resume,
         "ray_startup_s": round(ray_s, 3),
+        "ray": cluster_info(),
         "setup_s": round(t1 - t0, 3),
         "this_run": {
             "records_written": written,

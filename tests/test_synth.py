@@ -289,3 +289,12 @@ def test_umd_manifest_reader_reads_it(small):
         assert row["split"] == ("train" if "_01_" in Path(row["rgb_path"]).name else "test")
     novel_test = build_umd_manifest(out, split="novel", subset="test").to_pylist()
     assert [Path(r["rgb_path"]).parent.name for r in novel_test] == ["spoon_02"]
+
+
+def test_progress_lines(tmp_path):
+    from tools.synth.umd import ProgressPrinter
+
+    lines: list[str] = []
+    synth_umd(tmp_path, 3, seed=0, categories=["pot"], progress=ProgressPrinter(every_s=0.0, echo=lines.append))
+    assert len(lines) == 3 and lines[-1].startswith("synth umd: 3/3 frames")
+    assert "pot_01_00000002_rgb.jpg" in lines[-1]

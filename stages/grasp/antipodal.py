@@ -1,0 +1,136 @@
+"""`antipodal`: analytic parallel-jaw grasps on a part mask from a depth image (no learned weights).
+
+Pipeline (see docs/grasps.md): contact candidates where the smoothed depth is steep inside the mask ->
+antipodal pairs within the friction cone and the gripper's opening (KD-tree radius search) -> for each
+pair, fingertip depth limited by the surface under the open fingers, jaws closed over the depth image to
+find the real contacts, force closure at the contacts -> score (force closure over GraspNet's mu grid,
+centrality, depth support) -> NMS -> top-k, each with its 6-DoF pose and the paper's top-down pick.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from stages.base import Resources
+from stages.errors import SpecError
+from stages.grasp.base import GRASP_PLANNERS, GraspRequest, GraspResult
+from stages.grasp.candidates import DepthView, NoGrasp, antipodal_pairs, edge_pixels, make_view
+from stages.grasp.closing import close_jaws
+from stages.grasp.options import AntipodalOptions, parse_options
+from stages.grasp.pose import backproject_px, grasp_rows
+from stages.grasp.scoring import centrality, combine, friction_score, nms
+from stages.grasp.table_plane import CAMERA_DOWN, WorldFrame, fit_table_plane, part_on_plane
+
+_PLANE_CACHE_SIZE = 8
+
+
+class AntipodalPlanner:
+    """Stateless per request except for a small cache of table planes (several tasks share an image)."""
+
+    def __init__(self, spec: str, options: AntipodalOptions):
+        self.spec = spec
+        self.options = options
+        self.resources = Resources(num_cpus=options.num_cpus, batch_size=options.batch_size)
+        self._planes: OrderedDict[tuple, np.ndarray | None] = OrderedDict()
+
+    def setup(self) -> None:
+        """Nothing to load."""
+
+    def info(self) -> dict[str, Any]:
+        return {
+            "spec": self.spec,
+            "planner": "analytic antipodal (depth gradients)",
+            "options": asdict(self.options),
+        }
+
+    def plan(self, request: GraspRequest) -> GraspResult:
+        try:
+            return self._plan(request)
+        except NoGrasp as exc:
+            return GraspResult(grasps=[], reason=str(exc))
+
+    def _plan(self, request: GraspRequest) -> GraspResult:
+        opts = self.options
+        depth = np.asarray(request.depth, dtype=np.float32)
+        mask = np.asarray(request.mask).astype(bool)
+        intr = tuple(float(v) for v in request.intrinsics)
+        if len(intr) != 4:
+            raise NoGrasp(f"intrinsics must be [fx, fy, cx, cy], got {list(request.intrinsics)}")
+        rng = np.random.default_rng(opts.seed)
+        view = make_view(depth, mask, intr, opts)
+        edges = edge_pixels(view, opts, rng)
+        if len(edges.pts) < 1:
+            raise NoGrasp(f"no depth edges on the part mask (slope > edge_slope {opts.edge_slope})")
+        a_pts, b_pts = antipodal_pairs(view, edges, opts, rng)
+        if len(a_pts) == 0:
+            raise NoGrasp(
+                f"no antipodal contact pair within the gripper opening ({opts.gripper_width} m) "
+                f"at friction_coef {opts.friction_coef}"
+            )
+        closed = close_jaws(view, a_pts, b_pts, opts)
+        if len(closed) == 0:
+            why, count = closed.rejected.most_common(1)[0]
+            raise NoGrasp(
+                f"no grasp survived the collision and force-closure checks ({why}: {count} of {len(a_pts)})"
+            )
+
+        centres = 0.5 * (closed.p1 + closed.p2)
+        scores = combine(
+            friction_score(closed.min_mu), centrality(centres, view.mask), closed.support, opts.score_weights
+        )
+        centres_m = backproject_px(centres, closed.z_top, view.fx, view.fy, view.cx, view.cy)
+        axis = closed.p2 - closed.p1
+        angles = np.arctan2(axis[:, 1], axis[:, 0])
+        keep = nms(scores, centres_m, angles, opts.nms_radius, opts.nms_angle, opts.num_grasps)
+
+        world = self._world_frame(request, depth, view)
+        offset = np.array([view.x0, view.y0], dtype=np.float64)
+        rows = grasp_rows(
+            closed.p1[keep] + offset,
+            closed.p2[keep] + offset,
+            closed.z1[keep],
+            closed.z2[keep],
+            closed.z_top[keep],
+            closed.tip[keep],
+            closed.min_mu[keep],
+            scores[keep],
+            intr,  # type: ignore[arg-type]
+            opts.finger_height,
+            world.world_from_camera,
+        )
+        return GraspResult(
+            grasps=rows,
+            frame=world.frame,
+            world_from_camera=[float(x) for x in world.world_from_camera.ravel()],
+        )
+
+    def _world_frame(self, request: GraspRequest, depth: np.ndarray, view: DepthView) -> WorldFrame:
+        opts = self.options
+        if opts.extrinsics is not None:
+            return WorldFrame("extrinsics", np.asarray(opts.extrinsics, dtype=np.float64).reshape(4, 4))
+        intr = (view.fx, view.fy, view.cx + view.x0, view.cy + view.y0)
+        probe = depth[:: max(1, depth.shape[0] // 16), :: max(1, depth.shape[1] // 16)]
+        key = (request.row.get("depth_path"), depth.shape, intr, float(np.nansum(probe)))
+        if key in self._planes:
+            self._planes.move_to_end(key)
+            plane = self._planes[key]
+        else:
+            plane = fit_table_plane(depth, intr, opts.plane_threshold, opts.plane_iterations, opts.seed)
+            self._planes[key] = plane
+            if len(self._planes) > _PLANE_CACHE_SIZE:
+                self._planes.popitem(last=False)
+        crop_intr = (view.fx, view.fy, view.cx, view.cy)
+        if plane is None or not part_on_plane(plane, view.z, crop_intr, view.mask, opts.plane_threshold):
+            return WorldFrame("camera", CAMERA_DOWN.copy())
+        return WorldFrame("table_plane", plane)
+
+
+@GRASP_PLANNERS.register("antipodal")
+def make(arg: str = "", **options: Any) -> AntipodalPlanner:
+    if arg:
+        raise SpecError(f"the antipodal grasp planner takes no argument, got 'antipodal:{arg}'")
+    return AntipodalPlanner("antipodal", parse_options(options))

@@ -1,0 +1,63 @@
+"""run.toml: sections, overrides, and errors that name the key."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.build import validate_backends
+from pipeline.config import ConfigError, load_config
+from stages.errors import SpecError
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "run.toml"
+    path.write_text(text)
+    return path
+
+
+def test_file_then_flags(tmp_path):
+    path = _write(tmp_path, '[run]\nworkers = 3\n[grounding]\nbackend = "table:builtin"\nmax_reprompts = 4\n'
+                            '[segmenter]\nbackend = "gt"\n')
+    cfg = load_config(path, {"run": {"workers": 5}})
+    assert cfg.run.workers == 5 and cfg.grounding.max_reprompts == 4 and cfg.segmenter.backend == "gt"
+
+
+def test_preset_is_the_base_that_the_file_overrides(tmp_path):
+    path = _write(tmp_path, "[run]\nworkers = 3\n")
+    cfg = load_config(path, base={"run": {"workers": 1, "limit": 7}})
+    assert cfg.run.workers == 3 and cfg.run.limit == 7
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[run]\nworkerz = 2\n", "[run] unknown key 'workerz'"),
+        ("[runn]\nworkers = 2\n", "unknown section [runn]"),
+        ("[run]\nworkers = 0\n", "[run] workers: bad value 0"),
+        ('[run]\nworkers = "two"\n', "[run] workers: expected int"),
+        ('[grounding]\nmode = "sometimes"\n', "[grounding] mode: bad value 'sometimes'"),
+        ("[run\n", "run.toml"),
+    ],
+)
+def test_bad_keys_and_values_are_named(tmp_path, text, message):
+    with pytest.raises(ConfigError) as info:
+        load_config(_write(tmp_path, text))
+    assert message in str(info.value)
+
+
+def test_unknown_backend_option_is_named_by_the_backend(tmp_path):
+    cfg = load_config(_write(tmp_path, '[segmenter]\nbackend = "gt"\ncolour = 1\n[grasp]\nbackend = "none"\n'))
+    with pytest.raises(SpecError, match=r"\[segmenter\] unknown key 'colour'"):
+        validate_backends(cfg, tmp_path / "out")
+
+
+def test_unknown_backend_name_lists_the_known_ones(tmp_path):
+    cfg = load_config(None, {"detector": {"backend": "yolo:v8"}, "grasp": {"backend": "none"}})
+    with pytest.raises(SpecError, match=r"unknown detector backend 'yolo'.*known: .*gt"):
+        validate_backends(cfg, tmp_path / "out")
+
+
+def test_bad_stage_batch_size_is_named(tmp_path):
+    cfg = load_config(None, {"detector": {"backend": "gt", "batch_size": 0}, "grasp": {"backend": "none"}})
+    with pytest.raises(SpecError, match=r"\[detector\] batch_size"):
+        validate_backends(cfg, tmp_path / "out")

@@ -63,7 +63,8 @@ class Inputs:
 
 def read_records(out_dir: Path) -> pa.Table:
     """The records of a run: OUT/records/*.parquet (the columns scoring needs)."""
-    files = sorted((Path(out_dir) / "records").glob("*.parquet"))
+    # ".tmp-*" files are shards a killed run left half-written: never records
+    files = sorted(f for f in (Path(out_dir) / "records").glob("*.parquet") if not f.name.startswith("."))
     if not files:
         raise ScoreInputError(f"no records found: {Path(out_dir) / 'records'}/*.parquet does not exist")
     tables = []
@@ -158,6 +159,9 @@ def units_from_rows(
                 if task not in have:
                     unit.targets.append(_target(task, "missing_record", None, pred_dir, unit.item_id))
     inputs.units = list(by_key.values())
+    kept = Counter(u.split for u in inputs.units)
+    if kept:
+        inputs.notes.append("split(s) scored: " + ", ".join(f"{k} ({n} GT file(s))" for k, n in sorted(kept.items())))
     for split, n in sorted(skipped_split.items()):
         inputs.notes.append(f"left out {n} record(s) of split {split!r} (--split)")
     for task, n in sorted(skipped_task.items()):

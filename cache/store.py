@@ -97,22 +97,30 @@ class PromptStore:
     def __contains__(self, key: str) -> bool:
         return key in self._cache
 
-    def get(self, key: str) -> dict[str, Any] | None:
+    def get(self, key: str, verify: bool = False) -> dict[str, Any] | None:
+        """The entry, or None. A damaged entry is a miss (asked again, rewritten). `verify` also
+        recomputes the key from the entry's request (import and export always do)."""
         raw = self._cache.get(key)
         if raw is None:
             return None
         try:
-            return validate_entry(json.loads(raw), f"{self.path} key {key[:16]}")
-        except (ValueError, StoreError):
-            return None  # a damaged entry is a miss: the question is asked again and the entry rewritten
+            entry = json.loads(raw)
+            if entry.get("key") != key:
+                return None
+            if verify:
+                return validate_entry(entry, f"{self.path} key {key[:16]}")
+            return entry if isinstance(entry.get("parsed", {}).get("names"), list) else None
+        except (ValueError, AttributeError, StoreError):
+            return None
 
     def put(self, entry: dict[str, Any]) -> None:
         entry = validate_entry(entry, "new entry")
         self._cache.set(entry["key"], canonical_json(entry), retry=True)
 
     def entries(self) -> Iterator[dict[str, Any]]:
+        """Every entry that validates (its key is the digest of its request)."""
         for key in list(self._cache.iterkeys()):
-            e = self.get(key)
+            e = self.get(key, verify=True)
             if e is not None:
                 yield e
 

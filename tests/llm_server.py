@@ -101,6 +101,7 @@ class LLMServer:
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
+            wbufsize = 1 << 16  # headers and body in one write: no Nagle / delayed-ACK stall per reply
 
             def log_message(self, *args: Any) -> None:
                 pass
@@ -149,6 +150,7 @@ class LLMServer:
                         self.send_header(k, v)
                     self.end_headers()
                     self.wfile.write(data)
+                    self.wfile.flush()
                 except OSError:
                     pass  # the client gave up (a timeout test)
 

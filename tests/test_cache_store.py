@@ -44,6 +44,14 @@ def test_put_get_and_a_damaged_entry_is_a_miss(tmp_path):
     s.put(e)
     assert s.get(e["key"])["parsed"]["names"] == ["blade"]
     assert e["key"] in s and len(s) == 1
+    other = entry(req(task="grasp"))
+    s._cache.set(other["key"], json.dumps(e))  # an entry under another key than its own
+    assert s.get(other["key"]) is None
+    tampered = json.loads(json.dumps(e))
+    tampered["request"]["model"] = "x"
+    s._cache.set(e["key"], json.dumps(tampered))
+    assert s.get(e["key"]) is not None and s.get(e["key"], verify=True) is None
+    assert list(s.entries()) == []
     s._cache.set(e["key"], "{not json")
     assert s.get(e["key"]) is None
     with pytest.raises(StoreError, match="not the digest"):

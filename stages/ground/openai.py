@@ -139,27 +139,34 @@ class OpenAIGrounder:
 
     # -- the Grounder protocol ------------------------------------------------------------------------
 
+    # The memo is keyed by the arguments as given (a hit costs one dict lookup); the names are put in
+    # canonical order only on a miss, to build the prompt and its store key.
+
     def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
-        names = prompts.canonical_names(objects)
-        question = {"task": task, "objects": names}
-        ans, key = self._ask("objects", ("objects", task, tuple(names)), question,
-                             prompts.object_prompt(task, names),
-                             lambda text: prompts.parse_objects(text, names))
+        def build() -> tuple[dict[str, Any], str, Any]:
+            names = prompts.canonical_names(objects)
+            return ({"task": task, "objects": names}, prompts.object_prompt(task, names),
+                    lambda text: prompts.parse_objects(text, names))
+
+        ans, key = self._ask("objects", ("objects", task, tuple(objects)), build)
         return ObjectChoice(list(ans.names), ans.reason, [key])
 
     def choose_part(self, task: str, object_name: str) -> PartChoice:
-        question = {"task": task, "object": object_name}
-        ans, key = self._ask("part", ("part", task, object_name), question,
-                             prompts.part_prompt(task, object_name),
-                             lambda text: prompts.parse_parts(text, object_name, "part"))
+        def build() -> tuple[dict[str, Any], str, Any]:
+            return ({"task": task, "object": object_name}, prompts.part_prompt(task, object_name),
+                    lambda text: prompts.parse_parts(text, object_name, "part"))
+
+        ans, key = self._ask("part", ("part", task, object_name), build)
         return PartChoice(list(ans.names), ans.reason, [key])
 
     def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:
-        names = prompts.canonical_names(tried)
-        question = {"task": task, "object": object_name, "tried": names}
-        ans, key = self._ask("alternatives", ("alternatives", task, object_name, tuple(names)), question,
-                             prompts.alternatives_prompt(task, object_name, names),
-                             lambda text: prompts.parse_parts(text, object_name, "alternatives", exclude=names))
+        def build() -> tuple[dict[str, Any], str, Any]:
+            names = prompts.canonical_names(tried)
+            return ({"task": task, "object": object_name, "tried": names},
+                    prompts.alternatives_prompt(task, object_name, names),
+                    lambda text: prompts.parse_parts(text, object_name, "alternatives", exclude=names))
+
+        ans, key = self._ask("alternatives", ("alternatives", task, object_name, tuple(tried)), build)
         return PartChoice(list(ans.names), ans.reason, [key])
 
     def info(self) -> dict[str, Any]:
@@ -192,28 +199,37 @@ class OpenAIGrounder:
         rf = prompts.response_format(kind) if self.structured else None
         return make_request(self.model, prompts.messages_for(prompt), self.params, rf, prompts.TEMPLATE_VERSION)
 
-    def _ask(self, kind: Kind, memo_key: tuple, question: dict[str, Any], prompt: str,
-             parse_fn: Any) -> tuple[Answer, str]:
-        self._count("questions")
+    def _ask(self, kind: Kind, memo_key: tuple, build: Any) -> tuple[Answer, str]:
         hit = self._memo.get(memo_key)
+        with self._lock:
+            self._counts["questions"] += 1
+            if hit is not None:
+                self._counts["memo_hits"] += 1
         if hit is not None:
-            self._count("memo_hits")
             if isinstance(hit, GroundingError):
                 raise hit
             return hit
+        question, prompt, parse_fn = build()
         if self._client is None:
             self.setup()
         request = self._request(kind, prompt)
         key = request_key(request)
+        hit = self._memo.get(("key", key))  # the same prompt asked with the names in another order
+        if hit is not None:
+            self._memo[memo_key] = hit
+            self._count("memo_hits")
+            if isinstance(hit, GroundingError):
+                raise hit
+            return hit
         try:
             result = self._coalescer.run(key, lambda: self._resolve(kind, key, request, question, parse_fn))
         except GroundingError as exc:
             # An unreadable answer is deterministic enough to keep for this run (never in the store);
             # a server failure is not kept, so a later item asks again (within the retry budget).
             if exc.status == Status.LLM_UNPARSED:
-                self._memo[memo_key] = exc
+                self._memo[memo_key] = self._memo[("key", key)] = exc
             raise
-        self._memo[memo_key] = result
+        self._memo[memo_key] = self._memo[("key", key)] = result
         return result
 
     def _resolve(self, kind: Kind, key: str, request: dict[str, Any], question: dict[str, Any],

@@ -1,0 +1,163 @@
+"""LLM requests per corpus with the prompt store vs per-item prompting (the paper), and the cost of
+grounding an item on a store hit.
+
+A loopback chat-completions server (tests/llm_server.py) answers the paper's prompts from the builtin
+UMD grounding table. Items are UMD-like: one of the 17 tools per image, its affordances as tasks. The
+real ground and segment stages run, with a segmenter that recognises one name per (object, task) (the
+first, second or third the LLM gives), so the re-prompt loop runs as it would.
+
+  per-item (paper): one request per question each record asks; measured directly (a fresh grounder
+                    per item, no store) at the smallest size, counted from the grounder's questions
+                    at every size (they agree where both are measured).
+  store:            requests the server received in one run, and in a rerun over the same store.
+
+    .venv/bin/python tools/bench/bench_grounding.py --items 1000 10000
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import sys
+import tempfile
+import time
+import zlib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from llm_server import LLMServer, NameSegmenter, PaperBrain, stage_rows  # noqa: E402
+
+from cache.store import PromptStore  # noqa: E402
+from schemas.vocab import UMD_CATEGORIES, umd_tasks  # noqa: E402
+from stages.ground.base import GROUNDERS  # noqa: E402
+from stages.ground.stage import GroundStage  # noqa: E402
+from stages.ground.table import load_table  # noqa: E402
+from stages.segment.stage import SegmentStage  # noqa: E402
+
+BATCH = 512
+
+
+def vocabulary() -> tuple[dict[tuple[str, str], list[str]], set[tuple[str, str]]]:
+    entries, _ = load_table("builtin")
+    table = {(o, t): list(e.parts) for (o, t), e in entries.items() if o in UMD_CATEGORIES and e.can_do}
+    known = set()
+    for (o, t), parts in table.items():
+        known.add((o, parts[zlib.crc32(f"{o}/{t}".encode()) % min(3, len(parts))]))
+    return table, known
+
+
+def cases(n: int, seed: int) -> list[tuple[list[str], str]]:
+    rng = random.Random(seed)
+    cats = sorted(UMD_CATEGORIES)
+    out = []
+    for _ in range(n):
+        c = rng.choice(cats)
+        out.extend(([c], t) for t in umd_tasks(c))
+    return out
+
+
+def label(grounder, known, rows) -> list[dict]:
+    done = []
+    for i in range(0, len(rows), BATCH):
+        batch = rows[i : i + BATCH]
+        for stage in (GroundStage(grounder), SegmentStage(NameSegmenter(known), grounder, "full", 2)):
+            stage.setup()
+            batch = stage(batch)
+        done.extend(batch)
+    return done
+
+
+def openai(server: LLMServer, store: Path | str):
+    return GROUNDERS.create("openai:bench-model", base_url=server.base_url, store=str(store))
+
+
+def per_item_direct(server: LLMServer, known, rows) -> int:
+    """The paper: every record asks its own questions (no store, no memo)."""
+    before = len(server.requests)
+    for row in rows:
+        g = openai(server, "none")
+        label(g, known, [row])
+        g.close()
+    return len(server.requests) - before
+
+
+def hit_cost_us(server: LLMServer, store: Path, rows: list[dict]) -> tuple[float, float, float]:
+    """Microseconds per record for the grounding questions on a warm store: fresh grounder (store reads,
+    then its memo), warm grounder (memo only), and one raw store read."""
+    questions = []
+    for r in rows:
+        questions.append(("o", r["task"], [d["label"] for d in r["detections"]]))
+        if r["object_label"]:
+            questions.append(("p", r["task"], r["object_label"]))
+            if len(r["parts_tried"]) > 1:
+                questions.append(("a", r["task"], r["object_label"], r["parts_tried"][:1]))
+
+    def ask(g):
+        for q in questions:
+            if q[0] == "o":
+                g.choose_objects(q[1], q[2])
+            elif q[0] == "p":
+                g.choose_part(q[1], q[2])
+            else:
+                g.alternatives(q[1], q[2], q[3])
+
+    g = openai(server, store)
+    g.setup()
+    t = time.perf_counter()
+    ask(g)
+    fresh = (time.perf_counter() - t) / len(rows) * 1e6
+    t = time.perf_counter()
+    ask(g)
+    warm = (time.perf_counter() - t) / len(rows) * 1e6
+    assert g.usage()["requests"] == 0, "the store should have answered every question"
+    s = PromptStore(store)
+    keys = [e["key"] for e in s.entries()]
+    t = time.perf_counter()
+    for _ in range(20):
+        for k in keys:
+            s.get(k)
+    raw = (time.perf_counter() - t) / (20 * len(keys)) * 1e6
+    return fresh, warm, raw
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--items", type=int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--direct", type=int, default=1000, help="measure per-item prompting directly up to N items")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    table, known = vocabulary()
+    print(f"vocabulary: {len(UMD_CATEGORIES)} objects, {len(table)} (object, task) pairs; "
+          f"segmenter knows one name per pair")
+    with LLMServer(PaperBrain(table)) as server, tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for n in args.items:
+            rows = stage_rows(tmp, cases(n, args.seed))
+            store = tmp / f"store-{n}"
+            before = len(server.requests)
+            t = time.perf_counter()
+            g = openai(server, store)
+            out = label(g, known, [dict(r) for r in rows])
+            wall = time.perf_counter() - t
+            sent = len(server.requests) - before
+            questions = g.usage()["questions"]
+            g.close()
+            before = len(server.requests)
+            g2 = openai(server, store)
+            label(g2, known, [dict(r) for r in rows])
+            rerun = len(server.requests) - before
+            ok = sum(r["status"] == "pending" for r in out)
+            direct = per_item_direct(server, known, [dict(r) for r in rows]) if n <= args.direct else None
+            print(f"items {n:>6}: records {len(rows):>6} (masks {ok}), per-item prompting (paper) "
+                  f"{questions:>6} requests" + (f" (measured directly: {direct})" if direct is not None else "")
+                  + f"; with the store {sent} requests, rerun {rerun}; ratio {questions / max(sent, 1):.0f}x; "
+                  f"run {wall:.2f} s")
+            fresh, warm, raw = hit_cost_us(server, store, out)
+            print(f"items {n:>6}: grounding cost per record on a store hit: {fresh:.1f} us (fresh grounder: "
+                  f"store reads + memo), {warm:.2f} us (memo warm); one store read {raw:.1f} us")
+
+
+if __name__ == "__main__":
+    main()

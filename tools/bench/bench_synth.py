@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -37,15 +38,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         synth_umd(tmp / "warm", 2, args.seed)  # imports, caches
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         synth_umd(tmp / "w1", args.frames, args.seed, workers=1)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         synth_umd(tmp / f"w{args.workers}", args.frames, args.seed, workers=args.workers)
         t2 = time.perf_counter()
         s1, sn = (t1 - t0) / args.frames, (t2 - t1) / args.frames
         same = _files(tmp / "w1") == _files(tmp / f"w{args.workers}")
-        print(f"frames={args.frames}  workers=1: {s1:.3f} s/frame   workers={args.workers}: {sn:.3f} s/frame   "
-              f"speed-up {s1 / sn:.2f}x   identical files: {same}")
+        print(f"frames={args.frames}  workers=1: {s1:.3f} s/frame (CPU {(c1 - c0) / args.frames:.3f} s, all threads)"
+              f"   workers={args.workers}: {sn:.3f} s/frame   speed-up {s1 / sn:.2f}x   identical files: {same}")
+        print(f"load average now: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (wall times stretch under load)")
 
         # where the serial time goes
         jobs = plan(args.frames, resolve_categories(None))

@@ -19,7 +19,7 @@ from stages.io import load_depth, load_label, load_rgb
 from tools.synth.camera import camera_dirs, look_at, umd_camera
 from tools.synth.render import Light, Table, render
 from tools.synth.shapes import build_tool
-from tools.synth.umd import FrameJob, build_instance, plan, render_job, splits, synth_umd
+from tools.synth.umd import FrameJob, build_instance, plan, render_job, resolve_categories, splits, synth_umd
 from tools.synth.writer import mat_bytes
 
 NAMED = ["mug", "cup", "bowl", "knife", "spoon", "hammer", "turner", "trowel"]
@@ -260,6 +260,10 @@ def test_bad_arguments_name_the_problem(tmp_path):
         synth_umd(tmp_path, 1, seed=0, categories=["mug", "spork"])
     with pytest.raises(ValueError, match="seed"):
         synth_umd(tmp_path, 1, seed=-1)
+    with pytest.raises(ValueError, match="workers"):
+        synth_umd(tmp_path, 1, seed=0, workers=0)
+    assert resolve_categories("turner, Mug") == ["mug", "turner"]  # canonical order, case-insensitive
+    assert resolve_categories(None) == list(UMD_CATEGORIES)
 
 
 def test_cli(tmp_path):

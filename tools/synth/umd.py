@@ -46,6 +46,8 @@ def resolve_categories(categories: Iterable[str] | None) -> list[str]:
     """Selected categories in UMD's canonical order; unknown names are an error that lists the known ones."""
     if categories is None:
         return list(UMD_CATEGORIES)
+    if isinstance(categories, str):  # "mug,knife" rather than ["mug", "knife"]
+        categories = categories.split(",")
     wanted = [c.strip().lower() for c in categories if c.strip()]
     unknown = [c for c in wanted if c not in UMD_CATEGORIES]
     if unknown:

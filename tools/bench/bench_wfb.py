@@ -158,6 +158,23 @@ def corpus(frames: int, workers: int, chunk: int = 200) -> None:
     )
 
 
+def label_read_ms(n: int = 200) -> float:
+    """ms to read one 640x480 label.mat (MATLAB-style compressed) through stages.io.load_label."""
+    import tempfile
+
+    from scipy.io import savemat
+
+    from stages.io import load_label
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frame_label.mat"
+        savemat(path, {"gt_label": synth_frame(0)}, do_compression=True)
+        t = time.perf_counter()
+        for _ in range(n):
+            load_label(str(path))
+        return (time.perf_counter() - t) / n * 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", type=int, default=60, help="frames for the side-by-side timing")
@@ -169,7 +186,13 @@ def main() -> None:
     side_by_side("UMD-like frames (one tool per frame)", cases(args.images))
     side_by_side("worst case (GT and prediction span the frame)", full_frame_cases(max(args.images // 4, 5)))
     if args.frames:
-        corpus(args.frames, args.workers or os.cpu_count() or 1)
+        workers = args.workers or os.cpu_count() or 1
+        corpus(args.frames, workers)
+        ms = label_read_ms()
+        print(
+            f"  + reading label.mat: {ms:.2f} ms per frame -> ~{ms * args.frames / 1e3 / workers:.1f} s more "
+            f"for the corpus on {workers} processes"
+        )
 
 
 if __name__ == "__main__":

@@ -82,7 +82,7 @@ def score_unit(unit: Unit, settings: Settings) -> Scored:
 
 
 def _score_umd(unit: Unit, gt: np.ndarray, settings: Settings, out: Scored) -> None:
-    present = set(np.unique(gt).tolist())
+    present = set(np.flatnonzero(np.bincount(gt.ravel(), minlength=256)).tolist())  # faster than np.unique
     scored = [t for t in unit.targets if umd.task_id(t.task) in present]
     preds = {t.task: _prediction(unit, t, gt.shape, out) for t in scored}
     values = umd.score_image(preds, gt, settings.protocol)

@@ -14,6 +14,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from pycocotools import mask as mask_utils
 
 from schemas.rle import decode_mask
 
@@ -106,12 +107,12 @@ def focus_region(
         xs += [b[0], b[2]]
         ys += [b[1], b[3]]
     if rec.get("mask"):
-        m = decode_mask(rec["mask"])
-        if m.any():
-            rr, cc = np.nonzero(m)
-            sy, sx = h / m.shape[0], w / m.shape[1]
-            xs += [cc.min() * sx, (cc.max() + 1) * sx]
-            ys += [rr.min() * sy, (rr.max() + 1) * sy]
+        bx, by, bw, bh = mask_bbox(rec["mask"])
+        if bw > 0 and bh > 0:
+            mh, mw = rec["mask"]["size"]
+            sy, sx = h / mh, w / mw
+            xs += [bx * sx, (bx + bw) * sx]
+            ys += [by * sy, (by + bh) * sy]
     for g in rec.get("grasps") or []:
         if g.get("center_px") is not None:
             xs.append(g["center_px"][0])
@@ -126,6 +127,30 @@ def focus_region(
     if rx1 - rx0 < 2 or ry1 - ry0 < 2:
         return None
     return rx0, ry0, rx1, ry1
+
+
+def mask_bbox(rle: dict[str, Any]) -> tuple[float, float, float, float]:
+    """[x, y, w, h] of a record's RLE mask without decoding it."""
+    counts = rle["counts"]
+    coco = {
+        "size": list(rle["size"]),
+        "counts": counts.encode("ascii") if isinstance(counts, str) else counts,
+    }
+    x, y, w, h = mask_utils.toBbox(coco)
+    return float(x), float(y), float(w), float(h)
+
+
+def _tint(img: np.ndarray, mask: np.ndarray) -> None:
+    """Blend the mask colour into img (in place) and outline it; only the mask's bounding box is touched."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return
+    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    roi, m = img[y0:y1, x0:x1], mask[y0:y1, x0:x1] > 0
+    blended = cv2.addWeighted(roi, 0.5, np.full_like(roi, MASK), 0.5, 0.0)
+    np.copyto(roi, blended, where=m[..., None])
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(img, contours, -1, MASK, 1, cv2.LINE_AA)
 
 
 def render(
@@ -161,11 +186,8 @@ def render(
         if mask.shape != (h, w):
             notes.append(f"mask is {mask.shape[1]}x{mask.shape[0]}, the image {w}x{h}: resized to draw")
             mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
-        mask = cv2.resize(mask[y0:y1, x0:x1].astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-        tint = np.array(MASK, np.float32)
-        img[mask] = (0.5 * img[mask].astype(np.float32) + 0.5 * tint).astype(np.uint8)
-        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        cv2.drawContours(img, contours, -1, MASK, 1, cv2.LINE_AA)
+        mask = cv2.resize(mask[y0:y1, x0:x1].view(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+        _tint(img, mask)
 
     chosen = rec.get("object_box")
     for det in rec.get("detections") or []:

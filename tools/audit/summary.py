@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from schemas.record import STAGES
 from schemas.status import Status
@@ -57,8 +58,9 @@ def summarize(table: pa.Table) -> list[Table]:
         name: table.column(name).to_pylist() for name in ("item_id", "task", "status", "object_label", "part")
     }
     rounds = table.column("part_round").to_pylist()
-    has_mask = [m is not None for m in table.column("mask").to_pylist()]
-    n_grasps = [len(g) if g else 0 for g in table.column("grasps").to_pylist()]
+    # Masks and grasps are counted in Arrow: turning them into Python objects would dominate large runs.
+    has_mask = table.column("mask").is_valid().to_numpy(zero_copy_only=False)
+    n_grasps = pc.fill_null(pc.list_value_length(table.column("grasps")), 0).to_numpy(zero_copy_only=False)
     statuses = set(col["status"])
     order = _status_order(statuses)
     ok = Status.OK.value
@@ -76,9 +78,9 @@ def summarize(table: pa.Table) -> list[Table]:
                 ["items", n_items],
                 ["tasks", len(set(col["task"]))],
                 ["records ok", f"{n_ok} ({_pct(n_ok, n)})"],
-                ["records with a part mask", sum(has_mask)],
-                ["grasps", sum(n_grasps)],
-                ["records with >= 1 grasp", sum(g > 0 for g in n_grasps)],
+                ["records with a part mask", int(has_mask.sum())],
+                ["grasps", int(n_grasps.sum())],
+                ["records with >= 1 grasp", int((n_grasps > 0).sum())],
             ],
         )
     )
@@ -153,10 +155,14 @@ def _grounding(table: pa.Table) -> Table:
 
 
 def _stage_times(table: pa.Table) -> Table:
-    raw = table.column("stage_ms").to_pylist()
+    col = table.column("stage_ms")
     rows = []
     for stage in STAGES:
-        ms = np.array([r[stage] for r in raw if r and r.get(stage) is not None], dtype=np.float64)
+        if pa.types.is_struct(col.type) and col.type.get_field_index(stage) >= 0:
+            values = pc.struct_field(col, stage).drop_null()
+            ms = values.to_numpy(zero_copy_only=False).astype(np.float64)
+        else:
+            ms = np.zeros(0)
         if ms.size == 0:
             rows.append([stage, "-", "-", "-", "-"])
             continue

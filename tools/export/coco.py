@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import typer
 from pycocotools import mask as mask_utils
 from tqdm import tqdm
@@ -50,6 +51,34 @@ def _rle(mask: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _rows(table: pa.Table) -> list[dict[str, Any]]:
+    """The exported columns as dicts sorted by (item_id, task), read column by column (cheaper than rows)."""
+    cols = {c: table.column(c).to_pylist() for c in COLUMNS if c != "mask"}
+    mask = table.column("mask")
+    if pa.types.is_struct(mask.type):
+        valid = mask.is_valid().to_pylist()
+        sizes = pc.struct_field(mask, "size").to_pylist()
+        counts = pc.struct_field(mask, "counts").to_pylist()
+        masks = [
+            {"size": sz, "counts": ct} if ok else None
+            for ok, sz, ct in zip(valid, sizes, counts, strict=True)
+        ]
+    else:  # every shard lacks the column
+        masks = [None] * table.num_rows
+    rows = [{c: cols[c][i] for c in cols} | {"mask": masks[i]} for i in range(table.num_rows)]
+    rows.sort(key=lambda r: (r["item_id"], r["task"]))
+    return rows
+
+
+def _areas(rles: list[dict[str, Any]]) -> list[int]:
+    # pycocotools' batched area() builds a uint8 array from the batch length (overflows past 255 with
+    # numpy 2), so batches stay at 255.
+    out: list[int] = []
+    for k in range(0, len(rles), 255):
+        out.extend(int(a) for a in mask_utils.area(rles[k : k + 255]))
+    return out
+
+
 def _xywh(box: list[float] | None) -> list[float] | None:
     if box is None:
         return None
@@ -62,7 +91,7 @@ def coco_dataset(
 ) -> dict:
     """The COCO dict of a records table."""
     mode = CategoryMode(categories)
-    rows = sorted(table.select(COLUMNS).to_pylist(), key=lambda r: (r["item_id"], r["task"]))
+    rows = _rows(table)
     with_mask = [r for r in rows if r["mask"] is not None]
     skipped = Counter(r["status"] for r in rows if r["mask"] is None)
     for r in with_mask:
@@ -72,15 +101,18 @@ def coco_dataset(
     cat_id = {name: i + 1 for i, name in enumerate(names)}
     images: dict[str, dict[str, Any]] = {}
     annotations = []
-    for r in tqdm(with_mask, desc="export coco", unit="rec", disable=not progress):
+    # Areas and boxes for every mask in one pycocotools call each (per-mask calls dominate large runs).
+    rles = [_rle(r["mask"]) for r in with_mask]
+    areas = _areas(rles)
+    boxes = mask_utils.toBbox(rles).tolist() if rles else []
+    for i, r in enumerate(tqdm(with_mask, desc="export coco", unit="rec", disable=not progress)):
         h, w = (int(v) for v in r["mask"]["size"])
         where = f"record ({r['item_id']}, {r['task']})"
         if r["image_height"] is not None and (r["image_height"], r["image_width"]) != (h, w):
             raise ValueError(
                 f"{where}: mask is {w}x{h} but the image is {r['image_width']}x{r['image_height']}"
             )
-        rle = _rle(r["mask"])
-        area = int(mask_utils.area(rle))
+        rle, area = rles[i], int(areas[i])
         if area == 0:
             skipped["empty_mask"] += 1
             continue
@@ -104,7 +136,7 @@ def coco_dataset(
                 "category_id": cat_id[r["task"] if mode is CategoryMode.TASK else r["part"]],
                 "segmentation": {"size": [h, w], "counts": rle["counts"].decode("ascii")},
                 "area": area,
-                "bbox": [float(v) for v in mask_utils.toBbox(rle)],
+                "bbox": boxes[i],
                 "iscrowd": 0,
                 "score": r["mask_score"],
                 "task": r["task"],

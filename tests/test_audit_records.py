@@ -181,6 +181,9 @@ def test_load_records_merges_shards(tmp_path: Path) -> None:
         assert back["status"] == rec["status"]
         if rec["mask"] is not None:
             assert np.array_equal(decode_mask(back["mask"]), decode_mask(rec["mask"]))
+    # A shard being written (a dot-file) is not read.
+    (out / "records" / ".tmp-shard-2.parquet").write_bytes(b"partial")
+    assert load_records(out).num_rows == len(rows)
     sliced = load_records(out, ["item_id", "task", "not_a_column"])
     assert sliced.column_names == ["item_id", "task", "not_a_column"]
     assert sliced.column("not_a_column").null_count == len(rows)

@@ -10,10 +10,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from test_audit_records import write_run
 from typer.testing import CliRunner
 
+from schemas.record import records_table
 from schemas.rle import decode_mask, encode_mask
 from tools.audit import build_report, overlay
 from tools.audit.data import load_records
@@ -204,6 +206,10 @@ def test_run_json_counts_are_checked_against_the_records(tmp_path: Path) -> None
     n_ok = sum(r["status"] == "ok" for r in rows)
     assert f"ok {n_ok + 3} vs {n_ok}" in html
     assert "<td>resumed</td><td>true</td>" in html
+    # A record written twice is flagged.
+    pq.write_table(records_table(rows[:1]), out / "records" / "shard-9.parquet")
+    html = build_report(out, tmp_path / "r1", progress=False).read_text(encoding="utf-8")
+    assert "1 records repeat an (item_id, task)" in html
     (out / "run.json").unlink()
     html = build_report(out, tmp_path / "r1", progress=False).read_text(encoding="utf-8")
     assert "no run.json" in html and 'id="run"' not in html

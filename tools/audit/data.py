@@ -22,7 +22,8 @@ def record_files(out_dir: Path) -> list[Path]:
     rec_dir = out_dir / "records"
     if not rec_dir.is_dir():
         raise RunError(f"{out_dir} has no records/ directory: is it the output of `oval label`?")
-    files = sorted(rec_dir.glob("*.parquet"))
+    # A dot-file is a shard still being written (or left by a killed run): never a record.
+    files = sorted(p for p in rec_dir.glob("*.parquet") if not p.name.startswith("."))
     if not files:
         raise RunError(f"{rec_dir} holds no .parquet record shards")
     return files

@@ -171,6 +171,12 @@ def build_report(
         + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
         + ".",
     ]
+    keys = Counter(zip(table.column("item_id").to_pylist(), table.column("task").to_pylist(), strict=True))
+    dups = sum(c - 1 for c in keys.values() if c > 1)
+    if dups:
+        header.append(
+            f'<span class="error">Note: {dups} records repeat an (item_id, task) already on disk.</span>'
+        )
     mismatch = status_mismatch(run_json, dict(Counter(table.column("status").to_pylist())))
     if mismatch:
         header.append(f'<span class="error">Note: {_h(mismatch)}; the summary uses the records.</span>')

@@ -7,6 +7,10 @@ options are checked there, so a typo fails before any model loads) and loads in 
 from __future__ import annotations
 
 import os
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -253,6 +257,16 @@ class HFBackend:
         self.dtype: str | None = None
         self._ckpt_info: dict[str, Any] = {"checkpoint": self.ckpt.source}
         self._ready = False
+        self.timings: defaultdict[str, float] = defaultdict(float)  # ms per phase, summed over calls
+
+    @contextmanager
+    def timed(self, phase: str) -> Iterator[None]:
+        """Add the block's wall time to timings[phase] (pre / forward / post; read by the benchmark)."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[phase] += (time.perf_counter() - start) * 1000.0
 
     def check(self) -> None:
         """Validate backend-specific option values (raise SpecError)."""

@@ -141,24 +141,26 @@ class GroundingDinoDetector(HFBackend):
     def _run(self, work: list[tuple[DetectRequest, list[str]]]) -> list[Detections]:
         import torch
 
-        texts, spans = zip(*(caption([self.phrase(n) for n in names]) for _, names in work), strict=True)
-        inputs = self.processor(
-            images=[to_pil(r.image) for r, _ in work], text=list(texts), padding=True, return_tensors="pt"
-        )
-        enc = self.processor.tokenizer(list(texts), padding=True, return_offsets_mapping=True)
-        if enc["input_ids"] != inputs["input_ids"].tolist():
-            raise RuntimeError("grounding-dino: the tokenizer's ids differ from the processor's")
-        inputs = {k: v.to(self.device) for k, v in inputs.items()}
-        inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
-        with torch.inference_mode():
+        with self.timed("pre"):
+            texts, spans = zip(*(caption([self.phrase(n) for n in names]) for _, names in work), strict=True)
+            inputs = self.processor(
+                images=[to_pil(r.image) for r, _ in work], text=list(texts), padding=True, return_tensors="pt"
+            )
+            enc = self.processor.tokenizer(list(texts), padding=True, return_offsets_mapping=True)
+            if enc["input_ids"] != inputs["input_ids"].tolist():
+                raise RuntimeError("grounding-dino: the tokenizer's ids differ from the processor's")
+            inputs = {k: v.to(self.device) for k, v in inputs.items()}
+            inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
+        with self.timed("forward"), torch.inference_mode():
             outputs = self.model(**inputs)
-        logits = outputs.logits.float().cpu().numpy()
-        boxes = outputs.pred_boxes.float().cpu().numpy()
-        results = []
-        for j, (req, names) in enumerate(work):
-            h, w = req.image.shape[:2]
-            tokens = token_spans([tuple(o) for o in enc["offset_mapping"][j]], spans[j])
-            results.append(gdino_boxes(logits[j], boxes[j], names, tokens, h, w, self.threshold))
+            logits = outputs.logits.float().cpu().numpy()
+            boxes = outputs.pred_boxes.float().cpu().numpy()
+        with self.timed("post"):
+            results = []
+            for j, (req, names) in enumerate(work):
+                h, w = req.image.shape[:2]
+                tokens = token_spans([tuple(o) for o in enc["offset_mapping"][j]], spans[j])
+                results.append(gdino_boxes(logits[j], boxes[j], names, tokens, h, w, self.threshold))
         return results
 
     def extra_info(self) -> dict[str, Any]:

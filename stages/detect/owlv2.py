@@ -86,24 +86,26 @@ class Owlv2Detector(HFBackend):
     def _run(self, requests: list[DetectRequest]) -> list[Detections]:
         import torch
 
-        inputs = self.processor(
-            text=[self.texts(r.names) for r in requests],
-            images=[to_pil(r.image) for r in requests],
-            return_tensors="pt",
-            truncation=True,
-        )
-        inputs = {k: v.to(self.device) for k, v in inputs.items()}
-        inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
-        with torch.inference_mode():
+        with self.timed("pre"):
+            inputs = self.processor(
+                text=[self.texts(r.names) for r in requests],
+                images=[to_pil(r.image) for r in requests],
+                return_tensors="pt",
+                truncation=True,
+            )
+            inputs = {k: v.to(self.device) for k, v in inputs.items()}
+            inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
+        with self.timed("forward"), torch.inference_mode():
             outputs = self.model(**inputs)
-        logits = outputs.logits.float().cpu().numpy()
-        boxes = outputs.pred_boxes.float().cpu().numpy()
-        results = []
-        for j, req in enumerate(requests):
-            h, w = req.image.shape[:2]
-            dets = owlv2_boxes(logits[j], boxes[j], list(req.names), h, w, self.threshold)
-            dets = dets.nms_per_label(float(self.opts["nms_iou"]))
-            results.append(dets.select(np.arange(min(len(dets), int(self.opts["max_detections"])))))
+            logits = outputs.logits.float().cpu().numpy()
+            boxes = outputs.pred_boxes.float().cpu().numpy()
+        with self.timed("post"):
+            results = []
+            for j, req in enumerate(requests):
+                h, w = req.image.shape[:2]
+                dets = owlv2_boxes(logits[j], boxes[j], list(req.names), h, w, self.threshold)
+                dets = dets.nms_per_label(float(self.opts["nms_iou"]))
+                results.append(dets.select(np.arange(min(len(dets), int(self.opts["max_detections"])))))
         return results
 
     def extra_info(self) -> dict[str, Any]:

@@ -88,22 +88,25 @@ class ClipSegSegmenter(HFBackend):
     def _run(self, requests: list[PartRequest]) -> list[PartMask | None]:
         import torch
 
-        windows = [self.window(r) for r in requests]
-        crops = [to_pil(np.ascontiguousarray(r.image[y0:y1, x0:x1])) for r, (x0, y0, x1, y1) in zip(
-            requests, windows, strict=True)]
-        inputs = self.processor(text=[self.prompt(r) for r in requests], images=crops, padding=True,
-                                return_tensors="pt")
-        inputs = {k: v.to(self.device) for k, v in inputs.items()}
-        inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
-        with torch.inference_mode():
+        with self.timed("pre"):
+            windows = [self.window(r) for r in requests]
+            crops = [to_pil(np.ascontiguousarray(r.image[y0:y1, x0:x1]))
+                     for r, (x0, y0, x1, y1) in zip(requests, windows, strict=True)]
+            inputs = self.processor(text=[self.prompt(r) for r in requests], images=crops, padding=True,
+                                    return_tensors="pt")
+            inputs = {k: v.to(self.device) for k, v in inputs.items()}
+            inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
+        with self.timed("forward"), torch.inference_mode():
             logits = self.model(**inputs).logits
-        side = logits.shape[-2:]
-        probs = torch.sigmoid(logits.float()).reshape(len(requests), *side).cpu().numpy()  # B=1 is squeezed
-        results: list[PartMask | None] = []
-        for req, win, p in zip(requests, windows, probs, strict=True):
-            mask, score = heatmap_to_mask(p, win, req.image.shape[:2], req.object_box,
-                                          float(self.opts["mask_threshold"]))
-            results.append(PartMask(mask, score) if int(mask.sum()) >= int(self.opts["min_pixels"]) else None)
+            side = logits.shape[-2:]
+            probs = torch.sigmoid(logits.float()).reshape(len(requests), *side).cpu().numpy()  # B=1 is squeezed
+        with self.timed("post"):
+            results: list[PartMask | None] = []
+            for req, win, p in zip(requests, windows, probs, strict=True):
+                mask, score = heatmap_to_mask(p, win, req.image.shape[:2], req.object_box,
+                                              float(self.opts["mask_threshold"]))
+                ok = int(mask.sum()) >= int(self.opts["min_pixels"])
+                results.append(PartMask(mask, score) if ok else None)
         return results
 
     def extra_info(self) -> dict[str, Any]:

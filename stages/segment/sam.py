@@ -114,7 +114,8 @@ class SamSegmenter(HFBackend):
             x0, y0, x1, y1 = crop_window(req.object_box, float(self.opts["crop_margin"]), h, w)
             crops.append(DetectRequest(np.ascontiguousarray(req.image[y0:y1, x0:x1]), [part_query(req)], req.row))
             offsets.append((x0, y0))
-        dets = self.part_detector.detect(crops)
+        with self.timed("part_box"):
+            dets = self.part_detector.detect(crops)
         return [
             best_part_box(d.boxes, d.scores, off, req.object_box)
             for d, off, req in zip(dets, offsets, requests, strict=True)
@@ -132,9 +133,10 @@ class SamSegmenter(HFBackend):
 
         todo = [k for k in images if k not in self._cache]
         for keys in chunks(todo, int(self.opts["batch_size"])):
-            pre = self.processor(images=[to_pil(images[k]) for k in keys], return_tensors="pt")
-            pix = pre["pixel_values"].to(self.device, getattr(torch, self.dtype))
-            with torch.inference_mode():
+            with self.timed("pre"):
+                pre = self.processor(images=[to_pil(images[k]) for k in keys], return_tensors="pt")
+                pix = pre["pixel_values"].to(self.device, getattr(torch, self.dtype))
+            with self.timed("forward"), torch.inference_mode():
                 emb = self.model.get_image_embeddings(pix)
             for j, k in enumerate(keys):
                 orig = tuple(int(v) for v in pre["original_sizes"][j])
@@ -152,12 +154,14 @@ class SamSegmenter(HFBackend):
         self._cache.move_to_end(key)
         scale = np.array([resized[1] / orig[1], resized[0] / orig[0]] * 2, dtype=np.float64)
         b = torch.tensor(np.stack(boxes) * scale, dtype=torch.float32, device=self.device)[None]
-        with torch.inference_mode():
+        with self.timed("forward"), torch.inference_mode():
             out = self.model(image_embeddings=emb, input_boxes=b.to(emb.dtype), multimask_output=False)
-        masks = self.processor.image_processor.post_process_masks(
-            out.pred_masks.float().cpu(), [orig], [resized], mask_threshold=float(self.opts["mask_threshold"])
-        )[0]  # (n, 1, H, W)
-        return masks[:, 0].numpy().astype(bool), out.iou_scores[0, :, 0].float().cpu().numpy()
+            low_res, ious = out.pred_masks.float().cpu(), out.iou_scores[0, :, 0].float().cpu().numpy()
+        with self.timed("post"):
+            masks = self.processor.image_processor.post_process_masks(
+                low_res, [orig], [resized], mask_threshold=float(self.opts["mask_threshold"])
+            )[0]  # (n, 1, H, W)
+            return masks[:, 0].numpy().astype(bool), ious
 
     def segment(self, requests: list[PartRequest]) -> list[PartMask | None]:
         self._require_setup()

@@ -22,16 +22,19 @@ def _bars(ax: Any, groups: list[str], series: dict[str, list[float | None]]) -> 
     width = 0.8 / max(n, 1)
     x = np.arange(len(groups))
     cmap = plt.get_cmap("tab20c")
+    runs = [name for name in series if name.startswith("this run")]
+    hatches = ["", "//", "..", "xx", "\\\\", "++"]
     for i, (name, vals) in enumerate(series.items()):
         ys = [np.nan if v is None else v for v in vals]
-        color = RUN_COLOR if name.startswith("this run") else cmap(i % 20)
+        mine = name in runs
         ax.bar(
             x - 0.4 + width * (i + 0.5),
             ys,
             width,
             label=name,
-            color=color,
-            edgecolor="black" if name.startswith("this run") else "none",
+            color=RUN_COLOR if mine else cmap(i % 20),
+            hatch=hatches[runs.index(name) % len(hatches)] if mine else None,
+            edgecolor="black" if mine else "none",
             linewidth=0.6,
         )
     ax.set_xticks(x, groups)

@@ -173,7 +173,7 @@ def agd20k_report(scored: Scored, settings: Settings, by: str, notes: list[str])
             rows.append(
                 [
                     "this run",
-                    sigma,
+                    f"{sigma:g}",
                     *(cell.get(s, {}).get(m) for s in splits for m in METRICS),
                     *(cell.get(s, {}).get("n", 0) for s in splits),
                 ]
@@ -183,5 +183,5 @@ def agd20k_report(scored: Scored, settings: Settings, by: str, notes: list[str])
     entries = aggregate.agd20k_table(scored.rows, key=by)
     data["by"] = {by: entries}
     cols = ["Split", by.capitalize(), "sigma", "N", *METRICS]
-    rows = [[e["split"], e[by], e["sigma"], e["n"], *(e[m] for m in METRICS)] for e in entries]
+    rows = [[e["split"], e[by], f"{e['sigma']:g}", e["n"], *(e[m] for m in METRICS)] for e in entries]
     return Report(f"AGD20K KLD / SIM / NSS by {by}", cols, rows, base_notes, data)

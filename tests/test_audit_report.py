@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from schemas.record import records_table
 from schemas.rle import decode_mask, encode_mask
-from tools.audit import build_report, overlay
+from tools.audit import build_report, overlay, page
 from tools.audit.data import load_records
 from tools.audit.sample import record_key
 from tools.audit.summary import summarize
@@ -213,3 +213,12 @@ def test_run_json_counts_are_checked_against_the_records(tmp_path: Path) -> None
     (out / "run.json").unlink()
     html = build_report(out, tmp_path / "r1", progress=False).read_text(encoding="utf-8")
     assert "no run.json" in html and 'id="run"' not in html
+
+
+def test_large_reports_load_images_lazily() -> None:
+    rec = {"item_id": "a/b", "task": "grasp", "status": "ok"}
+    card = page.Card(rec, [page.View("img/x.jpg", 64, 48, "whole image")], [])
+    few = page.page_html("t", [], [], [], None, [("r-1", card)] * 3)
+    many = page.page_html("t", [], [], [], None, [("r-1", card)] * (page.LAZY_ABOVE + 1))
+    assert 'loading="lazy"' not in few
+    assert many.count('loading="lazy"') == page.LAZY_ABOVE + 1

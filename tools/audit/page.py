@@ -12,6 +12,8 @@ from tools.audit.summary import NONE, Table
 
 # The first column of these summary tables filters the record list when clicked.
 FILTER_COLUMNS = {"status": "status", "task": "task", "object": "object"}
+# Past this many cards, images load as they scroll into view (a browser holding thousands stalls).
+LAZY_ABOVE = 300
 
 
 @dataclass
@@ -130,15 +132,17 @@ def _row(dt: str, dd: str) -> str:
     return f"<dt>{dt}</dt><dd>{dd}</dd>"
 
 
-def _view(v: View, rec: dict[str, Any]) -> str:
+def _view(v: View, rec: dict[str, Any], lazy: bool) -> str:
     alt = f"{v.label} overlay of {rec.get('item_id')} for {rec.get('task')}"
     return (
         f'<a class="view" href="{_e(v.src)}" title="{_e(v.label)}">'
-        f'<img src="{_e(v.src)}" width="{v.width}" height="{v.height}" alt="{_e(alt)}"></a>'
+        f'<img src="{_e(v.src)}" width="{v.width}" height="{v.height}" alt="{_e(alt)}"'
+        + (' loading="lazy"' if lazy else "")
+        + "></a>"
     )
 
 
-def card_html(card: Card, anchor: str) -> str:
+def card_html(card: Card, anchor: str, lazy: bool = False) -> str:
     rec = card.rec
     status = rec.get("status") or ""
     obj = rec.get("object_label") or NONE
@@ -198,7 +202,7 @@ def card_html(card: Card, anchor: str) -> str:
     return (
         f'<article class="rec" id="{_e(anchor)}" data-status="{_e(status)}" data-task="{_e(rec.get("task"))}"'
         f' data-object="{_e(obj)}" data-text="{_e(text)}">'
-        f'<div class="views">{"".join(_view(v, rec) for v in card.images)}</div>'
+        f'<div class="views">{"".join(_view(v, rec, lazy) for v in card.images)}</div>'
         f'<div class="info"><h3>{title} <span class="status s-{_e(status)}">{_e(status)}</span>'
         f' <a class="muted" href="#{_e(anchor)}">#</a></h3>'
         f"<dl>{''.join(rows)}</dl></div></article>"
@@ -273,7 +277,7 @@ def page_html(
 </div>
 <p id="empty" class="muted">No record matches these filters.</p>
 <div id="rows">
-{"".join(card_html(card, anchor) for anchor, card in cards)}
+{"".join(card_html(card, anchor, len(cards) > LAZY_ABOVE) for anchor, card in cards)}
 </div>
 </section>
 </body>

@@ -130,6 +130,10 @@ class OpenAIGrounder:
                 backoff_max_s=float(self.opts["backoff_max_s"]),
             )
 
+    def forget(self) -> None:
+        """Drop the in-process memo (the store is kept): the next questions go to the store or the LLM."""
+        self._memo.clear()
+
     def close(self) -> None:
         if self._client is not None:
             self._client.close()

@@ -74,12 +74,13 @@ def openai(server: LLMServer, store: Path | str):
 
 
 def per_item_direct(server: LLMServer, known, rows) -> int:
-    """The paper: every record asks its own questions (no store, no memo)."""
+    """The paper: every record asks its own questions (no store; the memo is dropped per record)."""
     before = len(server.requests)
+    g = openai(server, "none")
     for row in rows:
-        g = openai(server, "none")
+        g.forget()
         label(g, known, [row])
-        g.close()
+    g.close()
     return len(server.requests) - before
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import pyarrow as pa
 
@@ -11,17 +11,25 @@ from stages.base import Stage
 
 
 class StageActor:
-    """Builds its stage and loads its models once per actor; every batch after that is only work."""
+    """Builds its stages and loads their models once per actor; every batch after that is only work.
 
-    def __init__(self, build: Callable[[], Stage]):
-        self.stage = build()
-        self.stage.setup()
+    Usually one stage; consecutive CPU-only stages may share one actor (see plan.stage_groups), which
+    saves a round trip through the object store and lets them share the decoded-file cache.
+    """
+
+    def __init__(self, builds: Sequence[Callable[[], Stage]]):
+        self.stages = [build() for build in builds]
+        for stage in self.stages:
+            stage.setup()
 
     def __call__(self, batch: pa.Table) -> pa.Table:
-        return records_table(self.stage(batch.to_pylist()))
+        rows = batch.to_pylist()
+        for stage in self.stages:
+            rows = stage(rows)
+        return records_table(rows)
 
 
-def named_actor_class(stage_name: str) -> type:
-    """A StageActor subclass named after the stage, so Ray's dashboards and logs say which it is."""
-    cls_name = "".join(part.capitalize() for part in stage_name.split("_")) + "Stage"
+def named_actor_class(stage_names: Sequence[str]) -> type:
+    """A StageActor subclass named after its stages, so Ray's dashboards and logs say which it is."""
+    cls_name = "".join(name.capitalize() for name in stage_names) + "Stage"
     return type(cls_name, (StageActor,), {"__module__": __name__})

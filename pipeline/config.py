@@ -22,7 +22,7 @@ class RunSection:
     batch_size: int = 16  # manifest rows per block
     limit: int = 0  # 0 = all items
     ray_address: str = ""  # "" = RAY_ADDRESS or a local instance
-    cpus_per_actor: float = 0.5
+    fuse_cpu_stages: bool = True  # consecutive CPU-only stages share one actor pool
     progress: bool = True
 
 
@@ -73,7 +73,6 @@ _CHECKS = {
     ("run", "workers"): lambda v: v >= 1,
     ("run", "batch_size"): lambda v: v >= 1,
     ("run", "limit"): lambda v: v >= 0,
-    ("run", "cpus_per_actor"): lambda v: v > 0,
     ("grounding", "max_reprompts"): lambda v: v >= 0,
     ("grounding", "mode"): lambda v: v in ("full", "no_reprompt", "vlm_only"),
 }

@@ -20,13 +20,34 @@ def manifest_blocks(items: pa.Table, rows_per_block: int) -> list[pa.Table]:
     return [items.slice(i, rows_per_block) for i in range(0, len(items), rows_per_block)]
 
 
+def stage_groups(names: list[str], resources: dict[str, Resources], fuse: bool) -> list[list[str]]:
+    """Consecutive CPU-only stages form one group (one actor pool) when `fuse`; a GPU stage is alone."""
+    groups: list[list[str]] = []
+    for name in names:
+        cpu_only = resources[name].num_gpus == 0
+        if fuse and cpu_only and groups and all(resources[n].num_gpus == 0 for n in groups[-1]):
+            groups[-1].append(name)
+        else:
+            groups.append([name])
+    return groups
+
+
+def group_resources(group: list[str], resources: dict[str, Resources]) -> Resources:
+    first = resources[group[0]]
+    return Resources(
+        num_cpus=max(resources[n].num_cpus for n in group),
+        num_gpus=max(resources[n].num_gpus for n in group),
+        batch_size=first.batch_size,
+    )
+
+
 def build_dataset(items: pa.Table, config: RunConfig, out: Path, resources: dict[str, Resources]) -> ray.data.Dataset:
     ds = ray.data.from_arrow(manifest_blocks(items, config.run.batch_size))
-    for name in stage_names(config):
-        res = resources[name]
+    for group in stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages):
+        res = group_resources(group, resources)
         ds = ds.map_batches(
-            named_actor_class(name),
-            fn_constructor_args=(partial(build_stage, name, config, out),),
+            named_actor_class(group),
+            fn_constructor_args=([partial(build_stage, name, config, out) for name in group],),
             batch_format="pyarrow",
             batch_size=res.batch_size,
             compute=ray.data.ActorPoolStrategy(min_size=1, max_size=config.run.workers),

@@ -9,13 +9,13 @@ from schemas.status import Status
 from stages.base import Batch, Row, Stage, fail
 from stages.detect.base import Detector, DetectRequest
 from stages.errors import InputError, ItemError
-from stages.io import load_depth, load_label, load_rgb
+from stages.io import check_depth, load_label, load_rgb
 
 
 def check_inputs(item: Row, shape: tuple[int, int]) -> None:
     """Fail an item early, with every one of its records, when a file it names is missing or wrong."""
     if item.get("depth_path"):
-        load_depth(item["depth_path"], shape)
+        check_depth(item["depth_path"], shape)
     if item.get("label_path"):
         load_label(item["label_path"], shape)
 

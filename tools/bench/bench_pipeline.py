@@ -1,0 +1,127 @@
+"""Throughput and memory of `oval label` with the offline backends, at two corpus sizes.
+
+Each size runs `oval label` in a fresh subprocess (its own local Ray) while this script samples the
+resident memory of the whole process tree (driver + Ray workers) and of the driver alone. The
+manifest reuses a small set of synthesized frames under distinct item ids, so the per-item work is real
+and the corpus size is what varies.
+
+    .venv/bin/python tools/bench/bench_pipeline.py --sizes 200 2000 --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pyarrow as pa
+
+from manifests.io import write_manifest
+from manifests.umd import build_umd_manifest
+from tools.synth.umd import synth_umd
+
+
+def replicated_manifest(root: Path, n: int, path: Path) -> Path:
+    base = build_umd_manifest(root).to_pylist()
+    rows = []
+    for i in range(n):
+        row = dict(base[i % len(base)])
+        row["item_id"] = f"{row['item_id']}#{i:06d}"
+        rows.append(row)
+    return write_manifest(pa.Table.from_pylist(rows, schema=pa.schema(build_umd_manifest(root).schema)), path)
+
+
+class TreeMemory:
+    """Peak RSS of a process and all its descendants, sampled every `period` seconds."""
+
+    def __init__(self, pid: int, period: float = 0.2):
+        self.proc = psutil.Process(pid)
+        self.period = period
+        self.peak_tree = 0
+        self.peak_driver = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                procs = [self.proc, *self.proc.children(recursive=True)]
+                rss = 0
+                for p in procs:
+                    try:
+                        rss += p.memory_info().rss
+                    except psutil.Error:
+                        pass
+                self.peak_tree = max(self.peak_tree, rss)
+                self.peak_driver = max(self.peak_driver, self.proc.memory_info().rss)
+            except psutil.Error:
+                pass
+            time.sleep(self.period)
+
+    def __enter__(self) -> TreeMemory:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
+    cmd = [sys.executable, "-m", "tools.cli", "label", str(manifest), "-o", str(out), "--detector", "gt",
+           "--segmenter", "gt", "--grounding", "table:builtin", "--grasp", grasp, "--workers", str(workers),
+           "--no-progress"]
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with TreeMemory(proc.pid) as mem:
+        stdout, stderr = proc.communicate()
+    wall = time.perf_counter() - start
+    if proc.returncode not in (0, 1):
+        raise SystemExit(f"oval label failed ({proc.returncode}):\n{stderr[-3000:]}")
+    run = json.loads((out / "run.json").read_text())
+    return {
+        "items": run["this_run"]["items_processed"],
+        "records": run["this_run"]["records_written"],
+        "items_per_s": run["this_run"]["items_per_s"],
+        "pipeline_s": run["this_run"]["wall_s"],
+        "ray_startup_s": run["ray_startup_s"],
+        "process_wall_s": round(wall, 2),
+        "peak_tree_mib": round(mem.peak_tree / 2**20, 1),
+        "peak_driver_mib": round(mem.peak_driver / 2**20, 1),
+        "by_status": run["records"]["by_status"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[200, 2000])
+    ap.add_argument("--frames", type=int, default=48, help="distinct synthesized frames behind the items")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--grasp", default="none", help="grasp backend (none = detect, ground, segment only)")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
+        tmp = Path(tmp)
+        synth_umd(tmp / "umd", args.frames, 0)
+        results = {}
+        for n in args.sizes:
+            manifest = replicated_manifest(tmp / "umd", n, tmp / f"m{n}.parquet")
+            results[n] = run_once(manifest, tmp / f"out{n}", args.workers, args.grasp)
+            print(json.dumps({"size": n, **results[n]}), flush=True)
+    small, large = results[min(results)], results[max(results)]
+
+    def row(key: str, fmt: str) -> str:
+        return " / ".join(f"{n}: {format(r[key], fmt)}" for n, r in results.items())
+
+    print(f"\nitems/s: {row('items_per_s', '.1f')}")
+    print(f"Ray start-up (s): {row('ray_startup_s', '.1f')}")
+    for key, what in (("peak_tree_mib", "process tree"), ("peak_driver_mib", "driver")):
+        print(f"peak memory, {what} (MiB): {row(key, '.0f')}  (largest / smallest = {large[key] / small[key]:.2f})")
+
+if __name__ == "__main__":
+    main()

@@ -325,3 +325,13 @@ def test_agd20k_by_object_and_predictions_from_manifest(tmp_path):
     assert res.exit_code == 0, res.output
     for e in json.loads(res.stdout)["scores"]:
         assert e["SIM"] == pytest.approx(1.0, abs=1e-6) and e["KLD"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_split_filter_and_nothing_to_score(umd_run, tmp_path):
+    out, _ = umd_run
+    res = runner.invoke(app, ["score", "umd", str(out), "--split", "test", "-f", "json"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["counts"]["scored"] == 5
+    res = runner.invoke(app, ["score", "umd", str(out), "--split", "train"])
+    assert res.exit_code == 2 and "nothing to score" in res.output and "split 'test'" in res.output
+    res = runner.invoke(app, ["score", "umd", "--manifest", str(tmp_path / "nope.parquet"), "--predictions", str(out)])
+    assert res.exit_code == 2 and "manifest not found" in res.output

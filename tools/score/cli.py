@@ -42,6 +42,7 @@ def _inputs(
     group_by_item: bool,
     tasks: set[str],
 ):
+    from manifests.errors import ManifestError
     from tools.score import inputs as inp
 
     if manifest is not None and predictions is None:
@@ -55,9 +56,12 @@ def _inputs(
             rows = inp.rows_from_records(inp.read_records(out))
         else:
             _fail("give the run folder OUT, or --manifest M with --predictions DIR")
-        return inp.units_from_rows(rows, group_by_item, predictions, set(splits) if splits else None, tasks)
-    except (inp.ScoreInputError, FileNotFoundError) as exc:
+        inputs = inp.units_from_rows(rows, group_by_item, predictions, set(splits) if splits else None, tasks)
+    except (inp.ScoreInputError, ManifestError, FileNotFoundError) as exc:
         _fail(str(exc))
+    if not inputs.units:
+        _fail("nothing to score" + (": " + "; ".join(inputs.notes) if inputs.notes else ""))
+    return inputs
 
 
 def _save_items(path: Path, rows: list[dict]) -> None:

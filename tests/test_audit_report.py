@@ -64,6 +64,18 @@ def test_summary_counts_come_from_the_records(tmp_path: Path) -> None:
     # The contain records needed a second part name ("inner_body" then "body"): 0% first answers.
     first = {(o, t): f for o, t, _, _, f in tables["parts"].rows}
     assert first[("mug", "contain")] == "0.0%" and first[("mug", "grasp")] == "100.0%"
+    # Every name tried but the one that segmented: contain's "inner_body" fails on every record that
+    # reached the segmenter, and a no_part record fails all its names.
+    want: Counter = Counter()
+    for r in rows:
+        names = r["parts_tried"] if r["part"] is None else r["parts_tried"][:-1]
+        want.update((r["object_label"], r["task"], n) for n in names)
+    failed = {(o, t, p): c for o, t, p, c, _ in tables["failed_parts"].rows}
+    assert failed == dict(want) and failed[("mug", "contain", "inner_body")] == sum(
+        r["task"] == "contain" and bool(r["parts_tried"]) for r in rows
+    )
+    rescued = {(o, t, p): k for o, t, p, _, k in tables["failed_parts"].rows}
+    assert rescued[("mug", "grasp", "handle")] == 0
     detect = next(r for r in tables["stage_ms"].rows if r[0] == "detect")
     assert float(detect[2]) == pytest.approx(np.mean([r["stage_ms"]["detect"] for r in rows]), abs=0.05)
     grounding = dict((r[0], r[1]) for r in tables["grounding"].rows)

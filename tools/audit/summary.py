@@ -21,6 +21,7 @@ SUMMARY_COLUMNS = [
     "object_label",
     "part",
     "part_round",
+    "parts_tried",
     "mask",
     "grasps",
     "stage_ms",
@@ -120,9 +121,32 @@ def summarize(table: pa.Table) -> list[Table]:
         )
     )
 
+    tables.append(_failed_parts(objects, col["task"], col["part"], table.column("parts_tried").to_pylist()))
     tables.append(_grounding(table))
     tables.append(_stage_times(table))
     return tables
+
+
+def _failed_parts(objects: list[str], tasks: list[str], parts: list[str | None], tried: list) -> Table:
+    """Part names the segmenter found nothing for: the vocabulary a detector lacks, or a wrong LLM guess."""
+    failed: Counter[tuple[str, str, str]] = Counter()
+    rescued: Counter[tuple[str, str, str]] = Counter()
+    for obj, task, part, names in zip(objects, tasks, parts, tried, strict=True):
+        names = names or []
+        misses = names[:-1] if part and names and names[-1] == part else names
+        for name in misses:
+            failed[(obj, task, name)] += 1
+            rescued[(obj, task, name)] += bool(part)
+    rows = [
+        [o, t, p, c, rescued[(o, t, p)]] for (o, t, p), c in sorted(failed.items(), key=lambda kv: -kv[1])
+    ]
+    return Table(
+        "failed_parts",
+        "Part names that gave no mask",
+        ["object", "task", "part name", "times", "then another name segmented"],
+        rows,
+        note="a name that never segments is worth a look: the segmenter may not know it",
+    )
 
 
 def _crosstab(key: str, title: str, values: list[str], statuses: list[str], order: list[str]) -> Table:

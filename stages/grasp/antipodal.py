@@ -77,10 +77,10 @@ class AntipodalPlanner:
             raise NoGrasp(
                 f"no grasp survived the collision and force-closure checks ({why}: {count} of {len(a_pts)})"
             )
-
         centres = 0.5 * (closed.p1 + closed.p2)
+        fc = friction_score(closed.min_mu)
         scores = combine(
-            friction_score(closed.min_mu), centrality(centres, view.mask), closed.support, opts.score_weights
+            fc, centrality(centres, view.centroid, view.radius), closed.support, opts.score_weights
         )
         centres_m = backproject_px(centres, closed.z_top, view.fx, view.fy, view.cx, view.cy)
         axis = closed.p2 - closed.p1

@@ -24,8 +24,8 @@ class DepthView:
     """The crop of one depth image the planner works on (all arrays share the crop's shape)."""
 
     z: np.ndarray  # raw depth (m), missing readings filled from the nearest valid pixel
-    zs: np.ndarray  # z smoothed (Gaussian, depth_sigma px)
-    gu: np.ndarray  # d zs / du (m/px)
+    zs: np.ndarray  # z smoothed (Gaussian, depth_sigma px) inside `inner`, z elsewhere
+    gu: np.ndarray  # d zs / du (m/px) inside `inner`, 0 elsewhere
     gv: np.ndarray  # d zs / dv (m/px)
     valid: np.ndarray  # the raw reading was valid
     mask: np.ndarray  # the part mask
@@ -36,6 +36,10 @@ class DepthView:
     cx: float  # principal point in crop coordinates
     cy: float
     z_near: float  # a near depth of the part (2nd percentile, m): pixel extents never exceed its
+    near_mask: np.ndarray  # the mask grown by one pixel (contacts may sit just outside it)
+    centroid: tuple[float, float]  # of the mask (u, v), crop pixels
+    radius: float  # the distance from the centroid to the mask's farthest bbox corner (px)
+    inner: tuple[slice, slice]  # the mask's box plus a border: zs, gu, gv are computed there only
 
 
 class NoGrasp(Exception):
@@ -62,13 +66,13 @@ def make_view(
     if area < opts.min_mask_px:
         raise NoGrasp(f"part mask too small ({area} px < min_mask_px {opts.min_mask_px})")
     box_depth = depth[by : by + bh, bx : bx + bw]
-    in_mask = valid_depth(box_depth) & mask[by : by + bh, bx : bx + bw]
-    n_valid = int(in_mask.sum())
+    in_mask = (valid_depth(box_depth) & mask[by : by + bh, bx : bx + bw]).view(np.uint8)
+    n_valid = int(cv2.countNonZero(in_mask))
     if n_valid == 0:
         raise NoGrasp("no depth reading on the part mask (all zero or NaN)")
     if n_valid < max(opts.min_mask_px // 2, 0.2 * area):
         raise NoGrasp(f"too few depth readings on the part mask ({n_valid} of {area} px)")
-    z_near = float(np.percentile(box_depth[in_mask], 2))
+    z_near = float(cv2.minMaxLoc(np.nan_to_num(box_depth, nan=0.0, posinf=0.0), mask=in_mask)[0])
     reach = np.hypot(0.5 * opts.gripper_width + opts.finger_width, 0.5 * opts.finger_height)
     margin = int(np.ceil(reach * max(fx, fy) / z_near)) + 4
     h, w = depth.shape
@@ -80,55 +84,94 @@ def make_view(
     if not valid.all():
         _, (iy, ix) = ndimage.distance_transform_edt(~valid, return_indices=True)
         z = z[iy, ix]
-    zs = cv2.GaussianBlur(z, (0, 0), opts.depth_sigma) if opts.depth_sigma > 0 else z
-    gu = cv2.Sobel(zs, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
-    gv = cv2.Sobel(zs, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
     part = mask[y0:y1, x0:x1]
     pad = ((y0 - big_y0, big_y1 - y1), (x0 - big_x0, big_x1 - x1))
     if any(p for pair in pad for p in pair):
         # Beyond the image border: depth 0 (nearer than any fingertip), so that a finger reaching there
         # collides and a grasp there is rejected, with no bounds checks downstream.
-        z, zs, gu, gv = (np.pad(a, pad) for a in (z, zs, gu, gv))
-        valid, part = np.pad(valid, pad), np.pad(part, pad)
-    return DepthView(z, zs, gu, gv, valid, part, big_x0, big_y0, fx, fy, cx - big_x0, cy - big_y0, z_near)
+        z, valid, part = np.pad(z, pad), np.pad(valid, pad), np.pad(part, pad)
+    # Gradients are only needed on the mask (contacts lie on it): smooth and differentiate its box
+    # plus a border, not the fingers' margin.
+    r = int(np.ceil(3 * opts.depth_sigma)) + 2
+    iy0, ix0 = by - big_y0 - r, bx - big_x0 - r
+    inner = (slice(max(iy0, 0), iy0 + bh + 2 * r), slice(max(ix0, 0), ix0 + bw + 2 * r))
+    z_in = z[inner]
+    zs_in = cv2.GaussianBlur(z_in, (0, 0), opts.depth_sigma) if opts.depth_sigma > 0 else z_in
+    zs = z.copy()
+    zs[inner] = zs_in
+    gu = np.zeros_like(z)
+    gv = np.zeros_like(z)
+    gu[inner] = cv2.Sobel(zs_in, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
+    gv[inner] = cv2.Sobel(zs_in, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
+    near = cv2.dilate(part.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    mom = cv2.moments(part.view(np.uint8), binaryImage=True)
+    cu, cv_ = mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]
+    # The farthest bbox corner bounds the mask's largest distance from its centroid.
+    bu0, bv0 = bx - big_x0, by - big_y0
+    radius = max(np.hypot(max(cu - bu0, bu0 + bw - 1 - cu), max(cv_ - bv0, bv0 + bh - 1 - cv_)), 1.0)
+    return DepthView(
+        z,
+        zs,
+        gu,
+        gv,
+        valid,
+        part,
+        big_x0,
+        big_y0,
+        fx,
+        fy,
+        cx - big_x0,
+        cy - big_y0,
+        z_near,
+        near,
+        (cu, cv_),
+        radius,
+        inner,
+    )
 
 
 @dataclass
 class Edges:
     """Steep mask pixels (metric depth slope > edge_slope) and their outward normals.
 
-    `steep` marks all of them (the targets a ray can hit); `pts`/`normals` are the sources, thinned
-    across the edge band and subsampled to max_edges."""
+    `angle` marks all of them (the targets a ray can hit); `pts`/`normals` are the sources, thinned
+    across the edge band and subsampled to about max_edges."""
 
-    steep: np.ndarray  # (h, w) bool
-    nu: np.ndarray  # (h, w) float32 unit outward normal, u component (0 off `steep`)
-    nv: np.ndarray
+    angle: np.ndarray  # (h, w) int16 outward normal direction in degrees [0, 360), -1 where not steep
     pts: np.ndarray  # (N, 2) float64 (u, v)
     normals: np.ndarray  # (N, 2) unit outward normals: the direction in which the depth grows
 
 
 def edge_pixels(view: DepthView, opts: AntipodalOptions, rng: np.random.Generator) -> Edges:
-    su = view.gu * view.fx / view.zs
-    sv = view.gv * view.fy / view.zs
-    slope2 = su * su + sv * sv
-    steep = (slope2 > opts.edge_slope**2) & view.mask & view.valid
-    mag = np.maximum(np.sqrt(view.gu * view.gu + view.gv * view.gv), 1e-12)
-    nu = np.where(steep, view.gu / mag, 0).astype(np.float32)
-    nv = np.where(steep, view.gv / mag, 0).astype(np.float32)
+    inner = view.inner
+    gu_in, gv_in, zs_in = view.gu[inner], view.gv[inner], view.zs[inner]
+    su = gu_in * (view.fx / zs_in)
+    sv = gv_in * (view.fy / zs_in)
+    slope2 = su * su
+    slope2 += sv * sv
+    steep = slope2 > opts.edge_slope**2
+    steep &= view.mask[inner]
+    steep &= view.valid[inner]
     vv, uu = np.nonzero(steep)
+    gu, gv = gu_in[vv, uu], gv_in[vv, uu]
+    mag = np.sqrt(gu * gu + gv * gv)
+    nu, nv = gu / mag, gv / mag
+    oy, ox = inner[0].start, inner[1].start
+    # Outward normal direction per steep pixel in whole degrees (-1 elsewhere): one lookup per ray step.
+    angle = np.full(view.z.shape, -1, dtype=np.int16)
+    angle[vv + oy, uu + ox] = np.rint(np.degrees(np.arctan2(nv, nu))).astype(np.int16) % 360
     # Thin the sources across the band: keep a pixel when the slope does not grow towards its inward
     # neighbour (against the gradient); the mask often ends before the ridge of the depth step.
-    h, w = slope2.shape
-    bu = np.clip(uu - np.rint(nu[vv, uu]).astype(np.int64), 0, w - 1)
-    bv = np.clip(vv - np.rint(nv[vv, uu]).astype(np.int64), 0, h - 1)
-    ridge = slope2[vv, uu] >= slope2[bv, bu]
-    vv, uu = vv[ridge], uu[ridge]
-    if len(uu) > opts.max_edges:
-        keep = np.sort(rng.choice(len(uu), opts.max_edges, replace=False))
-        vv, uu = vv[keep], uu[keep]
-    pts = np.stack([uu, vv], axis=1).astype(np.float64)
-    normals = np.stack([nu[vv, uu], nv[vv, uu]], axis=1).astype(np.float64)
-    return Edges(steep, nu, nv, pts, normals)
+    h, w = steep.shape
+    bu = np.clip(uu - np.rint(nu).astype(np.intp), 0, w - 1)
+    bv = np.clip(vv - np.rint(nv).astype(np.intp), 0, h - 1)
+    keep = slope2[vv, uu] >= slope2[bv, bu]
+    n = int(keep.sum())
+    if n > opts.max_edges:
+        keep &= rng.random(len(keep)) < opts.max_edges / n
+    pts = np.stack([uu[keep] + ox, vv[keep] + oy], axis=1).astype(np.float64)
+    normals = np.stack([nu[keep], nv[keep]], axis=1).astype(np.float64)
+    return Edges(angle, pts, normals)
 
 
 def antipodal_pairs(
@@ -149,30 +192,35 @@ def antipodal_pairs(
     zc = np.maximum(view.zs[pts[:, 1].astype(np.int64), pts[:, 0].astype(np.int64)], view.z_near)
     max_px = (opts.gripper_width * f / zc).astype(np.float32)  # opening in pixels at each source's depth
     steps = np.arange(1, int(np.ceil(max_px.max())) + 1, dtype=np.float32)
-    cos_a = np.float32(np.cos(np.arctan(opts.friction_coef)))
+    alpha = np.arctan(opts.friction_coef)
     du = (-normals[:, 0]).astype(np.float32)[:, None]
     dv = (-normals[:, 1]).astype(np.float32)[:, None]
-    pu = np.rint(pts[:, 0].astype(np.float32)[:, None] + steps * du).astype(np.int32)  # (N, L)
-    pv = np.rint(pts[:, 1].astype(np.float32)[:, None] + steps * dv).astype(np.int32)
+    pu = (pts[:, 0].astype(np.float32)[:, None] + 0.5 + steps * du).astype(np.int32)  # (N, L)
+    pv = (pts[:, 1].astype(np.float32)[:, None] + 0.5 + steps * dv).astype(np.int32)
     np.clip(pu, 0, w - 1, out=pu)
     np.clip(pv, 0, h - 1, out=pv)
-    flat = pv * w + pu
-    along = edges.nu.ravel()[flat] * du + edges.nv.ravel()[flat] * dv  # target normal along the ray
-    ok = edges.steep.ravel()[flat] & (along >= cos_a) & (steps <= max_px[:, None])
+    flat = pv * w
+    flat += pu
+    # A target's normal must point along the ray (away from the source) within the cone.
+    ray_deg = np.rint(np.degrees(np.arctan2(dv[:, 0], du[:, 0]))).astype(np.int16)[:, None]
+    target = edges.angle.ravel()[flat]
+    diff = np.abs((target - ray_deg + 540) % 360 - 180)
+    ok = (target >= 0) & (diff <= int(np.degrees(alpha))) & (steps <= max_px[:, None])
     found = ok.any(axis=1)
     first = np.argmax(ok, axis=1)[found]
     src = np.nonzero(found)[0]
-    a = pts[src]
-    b = np.stack([pu[src, first], pv[src, first]], axis=1).astype(np.float64)
-    if len(a) == 0:
+    if len(src) == 0:
         return empty
+    a = pts[src]
+    bu_, bv_ = pu[src, first], pv[src, first]
+    b = np.stack([bu_, bv_], axis=1).astype(np.float64)
     # The exact antipodality of the pixel pair (rounding moves the partner off the ray).
-    nb = np.stack([edges.nu[pv[src, first], pu[src, first]], edges.nv[pv[src, first], pu[src, first]]], 1)
+    t_ang = np.radians(edges.angle[bv_, bu_].astype(np.float64))
     e = b - a
-    dist = np.linalg.norm(e, axis=1)
+    dist = np.sqrt((e * e).sum(1))
     e /= np.maximum(dist, 1e-12)[:, None]
-    quality = np.minimum(-(normals[src] * e).sum(1), (nb * e).sum(1))
-    keep = quality >= cos_a
+    quality = np.minimum(-(normals[src] * e).sum(1), np.cos(t_ang) * e[:, 0] + np.sin(t_ang) * e[:, 1])
+    keep = quality >= np.cos(alpha) - 1e-9
     a, b, quality = a[keep], b[keep], quality[keep]
     if len(a) == 0:
         return empty
@@ -188,5 +236,5 @@ def antipodal_pairs(
     _, first_idx = np.unique(key[order], return_index=True)
     sel = np.sort(order[first_idx])
     if len(sel) > opts.max_candidates:
-        sel = np.sort(rng.choice(sel, opts.max_candidates, replace=False))
+        sel = sel[np.sort(np.argpartition(rng.random(len(sel)), opts.max_candidates)[: opts.max_candidates])]
     return a[sel], b[sel]

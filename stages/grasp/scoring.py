@@ -23,13 +23,10 @@ def friction_score(min_mu: np.ndarray) -> np.ndarray:
     return np.where(ok, 1.1 - MU_GRID[np.minimum(idx, len(MU_GRID) - 1)], 0.0)
 
 
-def centrality(centres: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def centrality(centres: np.ndarray, centroid: tuple[float, float], radius: float) -> np.ndarray:
     """1 at the mask's centroid, 0 at its farthest pixel (centres are (u, v) in the mask's pixels)."""
-    vv, uu = np.nonzero(mask)
-    cu, cv = uu.mean(), vv.mean()
-    r_max = max(float(np.sqrt(((uu - cu) ** 2 + (vv - cv) ** 2).max())), 1.0)
-    d = np.hypot(centres[:, 0] - cu, centres[:, 1] - cv)
-    return 1.0 - np.clip(d / r_max, 0.0, 1.0)
+    d = np.hypot(centres[:, 0] - centroid[0], centres[:, 1] - centroid[1])
+    return 1.0 - np.clip(d / radius, 0.0, 1.0)
 
 
 def combine(
@@ -44,17 +41,16 @@ def nms(
 ) -> np.ndarray:
     """Greedy NMS: indices of up to k grasps, best first. A grasp is suppressed by a better one whose
     3-D centre is within `radius` (m) and whose axis is within `angle_deg` (axes are lines: mod pi)."""
-    order = np.lexsort((np.arange(len(scores)), -scores))
-    alive = np.ones(len(scores), dtype=bool)
+    d2 = ((centres_m[:, None, :] - centres_m[None, :, :]) ** 2).sum(-1)
+    da = np.abs(np.mod(angles[:, None] - angles[None, :] + np.pi / 2, np.pi) - np.pi / 2)
+    close = (d2 < radius * radius) & (da < np.deg2rad(angle_deg))
+    suppressed = np.zeros(len(scores), dtype=bool)
     keep: list[int] = []
-    lim = np.deg2rad(angle_deg)
-    for idx in order:
-        if not alive[idx]:
+    for idx in np.lexsort((np.arange(len(scores)), -scores)).tolist():
+        if suppressed[idx]:
             continue
-        keep.append(int(idx))
+        keep.append(idx)
         if len(keep) >= k:
             break
-        d = np.linalg.norm(centres_m - centres_m[idx], axis=1)
-        da = np.abs(np.mod(angles - angles[idx] + np.pi / 2, np.pi) - np.pi / 2)
-        alive &= ~((d < radius) & (da < lim))
+        suppressed |= close[idx]
     return np.asarray(keep, dtype=np.int64)

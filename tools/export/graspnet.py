@@ -1,0 +1,157 @@
+"""GraspNet-1Billion arrays of a run: one `.npy` of shape (N, 17), float32, per record with grasps.
+
+Row layout (GraspNet's GraspGroup array): [score, width, height, depth, R (9, row-major), t (3),
+object_id]. R and t are the grasp pose in the OpenCV camera frame with GraspNet's axes (x approach,
+y closing, z finger height); metres. object_id indexes `objects.json` (the sorted object labels of the
+exported records; -1 when a record has none).
+
+Files: DIR/<item_id>__<task>.npy, the item id's `/` kept as folders and any other character outside
+[A-Za-z0-9._-] replaced by `_` (`tools/mug_01/mug_01_00000001` + `grasp` ->
+`tools/mug_01/mug_01_00000001__grasp.npy`). DIR/index.jsonl lists every file with its item id, task,
+object, number of grasps, grasp frame and world_from_camera.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterator
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from tools.audit.data import RunError, load_records
+
+COLUMNS = ["item_id", "task", "status", "object_label", "grasps", "grasp_frame", "world_from_camera"]
+MU_GRID = np.round(np.arange(1, 11) / 10.0, 1)
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
+
+
+class ScoreMode(StrEnum):
+    SCORE = "score"  # the planner's combined score
+    FRICTION = "friction"  # GraspNet's 1.1 - mu from the record's min_friction
+
+
+def safe_stem(item_id: str, task: str) -> str:
+    """The relative file stem of a record: item id folders kept, unsafe characters replaced."""
+    parts = [_UNSAFE.sub("_", p) for p in item_id.split("/")]
+    parts = [p if p not in ("", ".", "..") else "_" for p in parts]
+    return "/".join(parts) + "__" + (_UNSAFE.sub("_", task) or "_")
+
+
+def friction_score(min_friction: np.ndarray) -> np.ndarray:
+    """GraspNet's score: 1.1 - the smallest mu of 0.1 .. 1.0 at which the grasp is force-closure."""
+    idx = np.searchsorted(MU_GRID, np.asarray(min_friction, dtype=np.float64) - 1e-6, side="left")
+    return np.where(idx < len(MU_GRID), 1.1 - MU_GRID[np.minimum(idx, len(MU_GRID) - 1)], 0.0)
+
+
+def grasp_records(out_dir: Path) -> list[dict[str, Any]]:
+    """Records that carry grasps, sorted by (item_id, task); duplicates of a key are an error."""
+    rows = load_records(Path(out_dir), COLUMNS).to_pylist()
+    rows = sorted((r for r in rows if r["grasps"]), key=lambda r: (r["item_id"], r["task"]))
+    for a, b in zip(rows, rows[1:], strict=False):
+        if (a["item_id"], a["task"]) == (b["item_id"], b["task"]):
+            raise RunError(f"record ({a['item_id']}, {a['task']}) appears twice in {out_dir}/records")
+    return rows
+
+
+def unique_stems(rows: list[dict[str, Any]]) -> Iterator[tuple[dict[str, Any], str]]:
+    seen: dict[str, tuple[str, str]] = {}
+    for r in rows:
+        stem = safe_stem(r["item_id"], r["task"])
+        if stem in seen:
+            raise RunError(
+                f"records {seen[stem]} and ({r['item_id']}, {r['task']}) map to the same file name {stem!r}"
+            )
+        seen[stem] = (r["item_id"], r["task"])
+        yield r, stem
+
+
+def graspnet_array(
+    grasps: list[dict[str, Any]], object_id: int, score: ScoreMode | str = "score"
+) -> np.ndarray:
+    """(N, 17) float32 in GraspNet's layout from a record's `grasps` list."""
+    out = np.zeros((len(grasps), 17), dtype=np.float32)
+    for i, g in enumerate(grasps):
+        out[i, 0] = g["score"]
+        out[i, 1:4] = (g["width"], g["height"], g["depth"])
+        out[i, 4:13] = g["rotation"]
+        out[i, 13:16] = g["translation"]
+    if ScoreMode(score) is ScoreMode.FRICTION:
+        out[:, 0] = friction_score(np.array([g["min_friction"] for g in grasps]))
+    out[:, 16] = object_id
+    return out
+
+
+def save_atomic(path: Path, write) -> None:
+    """Write via a temp file and rename, so that a file on disk is always whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        write(fh)
+    os.replace(tmp, path)
+
+
+def write_index(dest: Path, entries: list[dict[str, Any]]) -> None:
+    text = "".join(json.dumps(e) + "\n" for e in entries)
+    save_atomic(dest / "index.jsonl", lambda fh: fh.write(text.encode("utf-8")))
+
+
+def export_graspnet(out_dir: Path, dest: Path, score: ScoreMode | str = "score") -> dict[str, Any]:
+    """Write the GraspNet arrays of the run in `out_dir` under `dest`; returns a summary."""
+    dest = Path(dest)
+    rows = grasp_records(out_dir)
+    objects = sorted({r["object_label"] for r in rows if r["object_label"]})
+    object_id = {name: i for i, name in enumerate(objects)}
+    entries = []
+    for r, stem in unique_stems(rows):
+        oid = object_id.get(r["object_label"], -1)
+        arr = graspnet_array(r["grasps"], oid, score)
+        save_atomic(dest / f"{stem}.npy", lambda fh, arr=arr: np.save(fh, arr))
+        entries.append(
+            {
+                "item_id": r["item_id"],
+                "task": r["task"],
+                "file": f"{stem}.npy",
+                "num_grasps": len(arr),
+                "object_label": r["object_label"],
+                "object_id": oid,
+                "grasp_frame": r["grasp_frame"],
+                "world_from_camera": r["world_from_camera"],
+            }
+        )
+    objects_json = json.dumps({name: i for name, i in object_id.items()}, indent=1)
+    save_atomic(dest / "objects.json", lambda fh: fh.write(objects_json.encode("utf-8")))
+    write_index(dest, entries)
+    return {"files": len(entries), "grasps": sum(e["num_grasps"] for e in entries), "objects": len(objects)}
+
+
+def graspnet(
+    out: Annotated[
+        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+    ],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
+    score: Annotated[
+        ScoreMode,
+        typer.Option("--score", help="Column 0: the planner's score, or GraspNet's 1.1 - min friction."),
+    ] = ScoreMode.SCORE,
+) -> None:
+    """Export a run's grasps as GraspNet-1Billion (N, 17) arrays, one .npy per record.
+
+    Layout per row: score, width, height, depth, rotation (9, row-major),
+    translation (3), object id; OpenCV camera frame, metres. See
+    docs/grasps.md.
+
+    Examples:
+
+        oval export graspnet runs/umd -o runs/umd/graspnet
+    """
+    from tools.errors import usage_errors
+
+    with usage_errors(RunError):
+        summary = export_graspnet(out, output, score)
+    typer.echo(f"wrote {summary['files']} files ({summary['grasps']} grasps) to {output}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from typing import Any
 
 import ray
@@ -30,11 +31,21 @@ def _question_key(method: str, args: tuple) -> tuple[str, str]:
     return method, json.dumps(args, separators=(",", ":"))
 
 
+def _driver_env(options: dict[str, Any]) -> dict[str, str]:
+    """The grounder's environment variables as the driver sees them (the API key, OPENAI_BASE_URL): Ray
+    workers may have been started before they were set, or run on other nodes. They travel as an actor
+    argument, never in options, a config or a file."""
+    names = {str(options.get("api_key_env") or "OPENAI_API_KEY"), "OPENAI_BASE_URL"}
+    return {n: os.environ[n] for n in sorted(names) if os.environ.get(n)}
+
+
 @ray.remote(num_cpus=0, max_concurrency=MAX_CONCURRENCY)
 class GrounderActor:
-    def __init__(self, spec: str, options: dict[str, Any]):
+    def __init__(self, spec: str, options: dict[str, Any], env: dict[str, str] | None = None):
         from stages.ground.base import GROUNDERS
 
+        for name, value in (env or {}).items():
+            os.environ[name] = value  # this actor's own process only
         self.grounder = GROUNDERS.create(spec, **options)
         self.grounder.setup()
         self.coalescer = Coalescer()
@@ -70,7 +81,9 @@ class GrounderActor:
 def start_grounder_actor(run_name: str, spec: str, options: dict[str, Any]) -> Any:
     """The run's grounder actor (created, or joined when it exists); waits until the grounder is built,
     so a bad spec or option fails here, in the driver."""
-    handle = GrounderActor.options(name=actor_name(run_name), get_if_exists=True).remote(spec, options)
+    handle = GrounderActor.options(name=actor_name(run_name), get_if_exists=True).remote(
+        spec, options, _driver_env(options)
+    )
     ray.get(handle.describe.remote())
     return handle
 

@@ -74,3 +74,23 @@ def test_a_bad_option_fails_in_the_driver(ray_local):
 
     with pytest.raises(Exception, match="unknown key 'nope'"):
         start_grounder_actor("bad-options", "openai:m", {"nope": 1})
+
+
+def test_the_drivers_key_reaches_the_actor_but_no_option_or_store(ray_local, tmp_path, monkeypatch):
+    from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
+
+    secret = "sk-actor-test-SECRET-42"
+    monkeypatch.setenv("MY_LLM_KEY", secret)  # set after Ray's workers started
+    with LLMServer(PaperBrain(TABLE)) as srv:
+        opts = {"base_url": srv.base_url, "store": str(tmp_path / "store"), "api_key_env": "MY_LLM_KEY"}
+        handle = start_grounder_actor(f"secret-{tmp_path.name}", "openai:test-model", opts)
+        try:
+            g = RemoteGrounder(handle)
+            assert g.choose_part("cut", "knife").parts == ["blade"]
+            assert srv.headers[0]["Authorization"] == f"Bearer {secret}"
+            assert secret not in repr(g.info()) and secret not in repr(opts)
+        finally:
+            stop_grounder_actor(handle)
+    for p in (tmp_path / "store").rglob("*"):
+        if p.is_file():
+            assert secret.encode() not in p.read_bytes()

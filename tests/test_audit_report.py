@@ -198,6 +198,7 @@ def test_prompts_come_from_the_prompt_store(tmp_path: Path) -> None:
     assert "Your task is to grasp. Which of these objects can do this task: mug, bowl" in html
     assert escape("Part: inner_body\nReason: the inner_body is the place") in html
     assert f"{2 * len(rows)} of {2 * len(rows)} keys found" in html
+    assert "tokens: 40 prompt <code" in html and "None" not in html  # entries count prompt tokens only
     # Without a store the keys are still listed.
     out2, rows2 = write_run(tmp_path / "nostore")
     html = build_report(out2, tmp_path / "report2", sample=None, progress=False).read_text(encoding="utf-8")

@@ -110,7 +110,8 @@ def _prompt(key: str, view: dict[str, Any] | None) -> str:
     if view is None:
         return f'<div><code>{_e(key)}</code> <span class="muted">not in the prompt store</span></div>'
     p, c = view["tokens"]
-    tokens = f", {p} + {c} tokens" if p is not None or c is not None else ""
+    counted = [f"{n} {what}" for n, what in ((p, "prompt"), (c, "completion")) if n is not None]
+    tokens = f", tokens: {' + '.join(counted)}" if counted else ""
     head = f"<b>{_e(view['kind'])}</b> &middot; {_e(view['model'])}{_e(tokens)}"
     if view["followup"]:
         head += " &middot; after a follow-up"

@@ -235,3 +235,23 @@ def test_large_reports_load_images_lazily() -> None:
     many = page.page_html("t", [], [], [], None, [("r-1", card)] * (page.LAZY_ABOVE + 1))
     assert 'loading="lazy"' not in few
     assert many.count('loading="lazy"') == page.LAZY_ABOVE + 1
+
+
+def test_run_json_llm_sections_come_first() -> None:
+    from tools.audit.runinfo import run_tables
+
+    run = {
+        "out": "/x",
+        "config": {"grounding": {"backend": "openai:gpt-4o"}},
+        "grounding_usage": {"http_requests": 7, "store_hits": 90, "prompt_tokens": 1200, "followups": False},
+    }
+    tables = run_tables(run)
+    assert tables[0].title.startswith("LLM: grounding_usage")
+    assert dict((k, v) for k, v in tables[0].rows) == {
+        "http_requests": 7,
+        "store_hits": 90,
+        "prompt_tokens": 1200,
+        "followups": "false",
+    }
+    assert [t.key for t in tables] == ["run-grounding_usage", "run-top", "run-config"]
+    assert run_tables(None) == []

@@ -12,7 +12,7 @@ from typing import Any
 from tools.audit.summary import Table
 
 # Sections that describe the LLM side, shown first under this title when present.
-LLM_KEYS = ("grounding", "llm", "prompt_store", "cache")
+LLM_KEYS = ("grounding_usage", "grounding", "llm", "prompt_store", "cache")
 MAX_ROWS = 300
 
 

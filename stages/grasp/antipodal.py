@@ -83,13 +83,13 @@ class AntipodalPlanner:
             fc, centrality(centres, view.centroid, view.radius), closed.support, opts.score_weights
         )
         centres_m = backproject_px(centres, closed.z_top, view.fx, view.fy, view.cx, view.cy)
-        axis = closed.p2 - closed.p1
-        angles = np.arctan2(axis[:, 1], axis[:, 0])
+        angles = np.arctan2(closed.axis[:, 1], closed.axis[:, 0])
         keep = nms(scores, centres_m, angles, opts.nms_radius, opts.nms_angle, opts.num_grasps)
 
         world = self._world_frame(request, depth, view)
         offset = np.array([view.x0, view.y0], dtype=np.float64)
         rows = grasp_rows(
+            closed.axis[keep],
             closed.p1[keep] + offset,
             closed.p2[keep] + offset,
             closed.z1[keep],

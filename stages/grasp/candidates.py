@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from stages.grasp.options import AntipodalOptions
 
@@ -23,7 +22,7 @@ from stages.grasp.options import AntipodalOptions
 class DepthView:
     """The crop of one depth image the planner works on (all arrays share the crop's shape)."""
 
-    z: np.ndarray  # raw depth (m), missing readings filled from the nearest valid pixel
+    z: np.ndarray  # raw depth (m), missing readings set far behind the farthest valid one
     zs: np.ndarray  # z smoothed (Gaussian, depth_sigma px) inside `inner`, z elsewhere
     gu: np.ndarray  # d zs / du (m/px) inside `inner`, 0 elsewhere
     gv: np.ndarray  # d zs / dv (m/px)
@@ -40,6 +39,9 @@ class DepthView:
     centroid: tuple[float, float]  # of the mask (u, v), crop pixels
     radius: float  # the distance from the centroid to the mask's farthest bbox corner (px)
     inner: tuple[slice, slice]  # the mask's box plus a border: zs, gu, gv are computed there only
+
+
+MISSING_DEPTH_OFFSET = 1.0  # a missing reading is taken this far (m) behind the farthest valid one
 
 
 class NoGrasp(Exception):
@@ -80,10 +82,10 @@ def make_view(
     y0, y1, x0, x1 = max(0, big_y0), min(h, big_y1), max(0, big_x0), min(w, big_x1)
     raw = depth[y0:y1, x0:x1]
     valid = valid_depth(raw)
-    z = np.where(valid, raw, 0).astype(np.float32)
-    if not valid.all():
-        _, (iy, ix) = ndimage.distance_transform_edt(~valid, return_indices=True)
-        z = z[iy, ix]
+    # A missing reading counts as far (free space): sensors lose depth at silhouettes, in shadows and
+    # beyond their range, so the part's edges stay where the valid readings end.
+    far = float(raw[valid].max()) + MISSING_DEPTH_OFFSET
+    z = np.where(valid, raw, far).astype(np.float32)
     part = mask[y0:y1, x0:x1]
     pad = ((y0 - big_y0, big_y1 - y1), (x0 - big_x0, big_x1 - x1))
     if any(p for pair in pad for p in pair):

@@ -33,6 +33,7 @@ class Closed:
     tip: np.ndarray  # (M,) fingertip depth (m)
     min_mu: np.ndarray  # (M,) smallest friction coefficient at which the pair is force-closure
     support: np.ndarray  # (M,) pad contact fraction x valid-depth fraction, in [0, 1]
+    axis: np.ndarray  # (M, 2) unit jaw axis (pixels), from jaw 1 to jaw 2
     index: np.ndarray  # (M,) positions of these candidates in the input
     rejected: Counter  # why the other candidates were dropped
 
@@ -122,7 +123,9 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     # Width at the contacts' depth, from the back-projected contacts.
     x1u, x1v = (p1u - view.cx) * z1 / fx, (p1v - view.cy) * z1 / fy
     x2u, x2v = (p2u - view.cx) * z2 / fx, (p2v - view.cy) * z2 / fy
-    width = np.sqrt((x1u - x2u) ** 2 + (x1v - x2v) ** 2 + (z1 - z2) ** 2)
+    ex, ey = au / fx, av / fy  # the closing direction in the camera's xy plane
+    el = np.sqrt(ex * ex + ey * ey)
+    width = np.abs((x2u - x1u) * ex + (x2v - x1v) * ey) / el  # the jaw opening at the contacts
 
     # Force closure: outward normals (metric image-plane depth gradients) against the contact line.
     gu, gv = view.gu.ravel(), view.gv.ravel()
@@ -168,6 +171,7 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
         tip[idx],
         mu[idx],
         support[idx],
+        np.stack([au[idx], av[idx]], axis=1),
         idx,
         rejected,
     )

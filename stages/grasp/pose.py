@@ -1,7 +1,8 @@
 """6-DoF grasp poses in the OpenCV camera frame (GraspNet's axes) and the paper's top-down pick.
 
-Rotation columns: x = approach (the camera's viewing axis, +z), y = closing direction (from contact 1 to
-contact 2, in the image plane), z = x cross y (finger height). `translation` is the grasp centre on the
+Rotation columns: x = approach (the camera's viewing axis, +z), y = closing direction (the jaw axis,
+from contact 1 to contact 2, in the image plane), z = x cross y (finger height). `width` is the jaw
+opening at the contacts: the contacts' separation along y. `translation` is the grasp centre on the
 part's top surface; the fingertips reach `depth` further along the approach, so the point between the
 fingertips is translation + depth * x. The pick is that point in the world frame with the gripper along
 world -z and the wrist yaw of the closing direction projected onto the world's xy plane.
@@ -19,16 +20,9 @@ def backproject_px(uv: np.ndarray, z: np.ndarray, fx: float, fy: float, cx: floa
     return np.stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z], axis=1)
 
 
-def canonical_order(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    """True where the contacts must be swapped so that the image angle of p1 -> p2 is in [-pi/2, pi/2)."""
-    d = p2 - p1
-    ang = np.arctan2(d[:, 1], d[:, 0])
-    return (ang >= np.pi / 2) | (ang < -np.pi / 2)
-
-
-def rotations(p1: np.ndarray, p2: np.ndarray, fx: float, fy: float) -> np.ndarray:
-    """(N, 3, 3) rotations with columns approach (+z), closing (image plane), height."""
-    d = np.stack([(p2[:, 0] - p1[:, 0]) / fx, (p2[:, 1] - p1[:, 1]) / fy], axis=1)
+def rotations(axis: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """(N, 3, 3) rotations with columns approach (+z), closing (the jaw axis, image plane), height."""
+    d = np.stack([axis[:, 0] / fx, axis[:, 1] / fy], axis=1)
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-15)
     n = len(d)
     rot = np.zeros((n, 3, 3))
@@ -50,6 +44,7 @@ def top_down_pick(points: np.ndarray, closing: np.ndarray, world_from_camera: np
 
 
 def grasp_rows(
+    axis: np.ndarray,
     p1: np.ndarray,
     p2: np.ndarray,
     z1: np.ndarray,
@@ -62,22 +57,25 @@ def grasp_rows(
     finger_height: float,
     world_from_camera: np.ndarray,
 ) -> list[dict[str, Any]]:
-    """GRASP_STRUCT rows; pixel inputs are full-image (u, v)."""
+    """GRASP_STRUCT rows. Pixel inputs are full-image (u, v); `axis` is the unit jaw axis (pixels) from
+    contact 1 to contact 2. Axes are folded so that the image angle lies in [-pi/2, pi/2)."""
     fx, fy, cx, cy = intrinsics
-    swap = canonical_order(p1, p2)
+    angle = np.arctan2(axis[:, 1], axis[:, 0])
+    swap = (angle >= np.pi / 2) | (angle < -np.pi / 2)
+    axis = np.where(swap[:, None], -axis, axis)
+    angle = np.arctan2(axis[:, 1], axis[:, 0])
     p1, p2 = np.where(swap[:, None], p2, p1), np.where(swap[:, None], p1, p2)
     z1, z2 = np.where(swap, z2, z1), np.where(swap, z1, z2)
     centre = 0.5 * (p1 + p2)
-    rot = rotations(p1, p2, fx, fy)
+    rot = rotations(axis, fx, fy)
     trans = backproject_px(centre, z_top, fx, fy, cx, cy)
     x1 = backproject_px(p1, z1, fx, fy, cx, cy)
     x2 = backproject_px(p2, z2, fx, fy, cx, cy)
-    width = np.linalg.norm(x2 - x1, axis=1)
+    width = np.abs(((x2 - x1) * rot[:, :, 1]).sum(1))  # jaw opening: along the closing direction
     depth = tip - z_top
     tips = trans + depth[:, None] * rot[:, :, 0]
     pick = top_down_pick(tips, rot[:, :, 1], world_from_camera)
     d = p2 - p1
-    angle = np.arctan2(d[:, 1], d[:, 0])
     n = len(p1)
     cols = {
         "score": scores.tolist(),
@@ -88,7 +86,7 @@ def grasp_rows(
         "contact_points": np.concatenate([x1, x2], axis=1).tolist(),
         "center_px": centre.tolist(),
         "angle": angle.tolist(),
-        "width_px": np.linalg.norm(d, axis=1).tolist(),
+        "width_px": np.abs((d * axis).sum(1)).tolist(),
         "min_friction": np.asarray(min_mu, dtype=np.float64).tolist(),
     }
     picks = pick.tolist()

@@ -1,0 +1,366 @@
+"""The antipodal grasp planner on ray-cast scenes of known geometry (a handle of known thickness)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from schemas.record import GRASP_STRUCT, new_record, records_table
+from stages.errors import SpecError
+from stages.grasp.base import GRASP_PLANNERS, GraspRequest
+from stages.grasp.table_plane import CAMERA_DOWN
+
+W, H = 640, 480
+F = 570.3
+GRIPPER = 0.05
+FINGER_W, FINGER_H = 0.01, 0.02
+MU = 0.5
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def camera_pose(height: float, tilt_deg: float = 0.0) -> np.ndarray:
+    """world_from_camera (OpenCV axes) of a camera `height` m from the world origin, looking at it."""
+    down = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])
+    rot = rot_x(math.radians(tilt_deg)) @ down
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = rot @ np.array([0.0, 0.0, -height])
+    return out
+
+
+def render_scene(
+    shape: str = "box",
+    thickness: float = 0.02,
+    yaw: float = 0.5,
+    height: float = 0.6,
+    tilt_deg: float = 0.0,
+    scale: int = 1,
+    table: bool = True,
+    head: bool = True,
+    length: float = 0.14,
+) -> dict:
+    """A handle lying on a table along world direction `yaw` (centre at the origin), optionally with a
+    box head at one end; depth (m) and the handle's mask by open3d ray casting."""
+    import open3d as o3d
+
+    meshes = []
+    if table:
+        slab = o3d.geometry.TriangleMesh.create_box(2.0, 2.0, 0.02)
+        slab.translate((-1.0, -1.0, -0.02))
+        meshes.append(slab)
+    if shape == "box":
+        handle = o3d.geometry.TriangleMesh.create_box(length, thickness, thickness)
+        handle.translate((-length / 2, -thickness / 2, 0.0))
+    else:
+        handle = o3d.geometry.TriangleMesh.create_cylinder(thickness / 2, length, resolution=64)
+        handle.rotate(np.array([[0, 0, 1.0], [0, 1, 0], [-1, 0, 0]]), center=(0, 0, 0))  # axis along x
+        handle.translate((0.0, 0.0, thickness / 2))
+    handle.rotate(rot_z(yaw), center=(0, 0, 0))
+    meshes.append(handle)
+    if head:
+        box = o3d.geometry.TriangleMesh.create_box(0.04, 0.08, 0.04)
+        box.translate((length / 2, -0.04, 0.0))
+        box.rotate(rot_z(yaw), center=(0, 0, 0))
+        meshes.append(box)
+    scene = o3d.t.geometry.RaycastingScene()
+    ids = [scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m)) for m in meshes]
+    pose = camera_pose(height, tilt_deg)
+    w, h, f = W * scale, H * scale, F * scale
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    k = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
+    cam_from_world = np.linalg.inv(pose)
+    rays = scene.create_rays_pinhole(o3d.core.Tensor(k), o3d.core.Tensor(cam_from_world), w, h)
+    ans = scene.cast_rays(rays)
+    t = ans["t_hit"].numpy()
+    hit = np.isfinite(t)
+    r = rays.numpy()
+    pts = r[..., :3] + np.where(hit, t, 0)[..., None] * r[..., 3:]
+    z = (pts @ cam_from_world[:3, :3].T + cam_from_world[:3, 3])[..., 2]
+    gid = ans["geometry_ids"].numpy()
+    return {
+        "depth": np.where(hit, z, 0).astype(np.float32),
+        "mask": hit & (gid == ids[1 if table else 0]),
+        "intrinsics": (f, f, cx, cy),
+        "world_from_camera": pose,
+        "axis": np.array([math.cos(yaw), math.sin(yaw), 0.0]),
+        "thickness": thickness,
+        "length": length,
+    }
+
+
+def planner(**options):
+    base = dict(gripper_width=GRIPPER, friction_coef=MU, finger_width=FINGER_W, finger_height=FINGER_H)
+    base.update(options)
+    return GRASP_PLANNERS.create("antipodal", **base)
+
+
+def plan(scene: dict, **options):
+    req = GraspRequest(scene["depth"], scene["mask"], scene["intrinsics"], {"depth_path": None})
+    return planner(**options).plan(req)
+
+
+def to_world(pose: np.ndarray, p) -> np.ndarray:
+    return pose[:3, :3] @ np.asarray(p, dtype=np.float64) + pose[:3, 3]
+
+
+@pytest.fixture(scope="module", params=["box", "cylinder"])
+def handle(request):
+    # A box seen by a tilted camera needs a wider opening than its thickness (the jaws close in the
+    # camera's xy plane); a cylinder's extent is its diameter in any direction.
+    thickness, tilt = (0.02, 0.0) if request.param == "box" else (0.024, 10.0)
+    scene = render_scene(request.param, thickness=thickness, yaw=0.5, tilt_deg=tilt)
+    return scene, plan(scene)
+
+
+def test_grasps_lie_on_the_handle_across_its_thickness(handle):
+    scene, res = handle
+    assert len(res.grasps) >= 5, res.reason
+    pose, axis, thick = scene["world_from_camera"], scene["axis"], scene["thickness"]
+    side = np.cross([0, 0, 1.0], axis)  # horizontal, across the handle
+    for g in res.grasps:
+        u, v = g["center_px"]
+        assert scene["mask"][int(round(v)), int(round(u))], "grasp centre outside the part mask"
+        centre = to_world(pose, g["translation"])
+        assert abs(centre @ side) < thick / 2, "centre off the handle"
+        assert abs(centre @ axis) < scene["length"] / 2
+        assert g["width"] == pytest.approx(thick, abs=0.0025)
+        rot = np.array(g["rotation"]).reshape(3, 3)
+        closing_w = pose[:3, :3] @ rot[:, 1]
+        assert abs(closing_w @ axis) < 0.1, "closing direction not across the handle"
+        # The contacts lie on opposite faces of the handle: antipodal across its thickness.
+        c1 = to_world(pose, g["contact_points"][:3])
+        c2 = to_world(pose, g["contact_points"][3:])
+        d1, d2 = c1 @ side, c2 @ side
+        assert d1 * d2 < 0
+        assert abs(d1 - d2) == pytest.approx(thick, abs=0.003)
+        assert g["min_friction"] <= MU
+        assert 0.0 <= g["score"] <= 1.0
+
+
+def test_pose_axes_follow_graspnet_convention(handle):
+    _, res = handle
+    for g in res.grasps:
+        rot = np.array(g["rotation"]).reshape(3, 3)
+        np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-5)
+        assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-5)
+        np.testing.assert_allclose(rot[:, 0], [0, 0, 1], atol=1e-6)  # approach along the camera's z
+        assert -math.pi / 2 <= g["angle"] < math.pi / 2
+        assert g["height"] == pytest.approx(FINGER_H)
+        assert g["depth"] > 0
+
+
+def test_no_finger_footprint_collides_with_the_depth(handle):
+    scene, res = handle
+    depth = scene["depth"]
+    fx = scene["intrinsics"][0]
+    for g in res.grasps:
+        tip = g["translation"][2] + g["depth"]
+        u0, v0 = g["center_px"]
+        a = np.array([math.cos(g["angle"]), math.sin(g["angle"])])
+        b = np.array([-a[1], a[0]])
+        z_ref = g["translation"][2]
+        half, fw, fh = GRIPPER / 2 * fx / z_ref, FINGER_W * fx / z_ref, FINGER_H * fx / z_ref
+        for sign in (-1, 1):
+            s = sign * np.arange(half + 1.0, half + fw - 0.5, 0.5)
+            t = np.arange(-fh / 2 + 0.5, fh / 2 - 0.5, 0.5)
+            uu = np.rint(u0 + s[:, None] * a[0] + t[None, :] * b[0]).astype(int)
+            vv = np.rint(v0 + s[:, None] * a[1] + t[None, :] * b[1]).astype(int)
+            under = depth[vv, uu]
+            assert (under >= tip).all(), f"finger footprint hits depth {under.min():.4f} < tip {tip:.4f}"
+
+
+def test_top_down_pick_in_the_configured_world_frame():
+    scene = render_scene("box", thickness=0.02, yaw=-0.7, tilt_deg=15)
+    pose = scene["world_from_camera"]
+    res = plan(scene, extrinsics=pose.ravel().tolist())
+    assert res.frame == "extrinsics"
+    np.testing.assert_allclose(np.array(res.world_from_camera).reshape(4, 4), pose)
+    side = np.cross([0, 0, 1.0], scene["axis"])
+    assert res.grasps
+    for g in res.grasps:
+        p = g["pick"]
+        assert 0.0 < p["z"] < 0.02  # between the table and the top of the handle
+        assert abs(np.array([p["x"], p["y"], 0.0]) @ side) < 0.01
+        # wrist yaw: the closing direction lies across the handle
+        assert abs(math.cos(p["yaw"] - (-0.7))) < 0.1
+        assert -math.pi / 2 <= p["yaw"] < math.pi / 2
+
+
+def test_table_plane_frame_matches_the_true_table():
+    scene = render_scene("box", thickness=0.02, yaw=-0.7, tilt_deg=15)
+    true = scene["world_from_camera"]
+    res = plan(scene)
+    assert res.frame == "table_plane"
+    fit = np.array(res.world_from_camera).reshape(4, 4)
+    # world z (the table normal) in camera coordinates, fitted vs true
+    cos = float(fit[2, :3] @ true[:3, :3][2, :])
+    assert cos > math.cos(math.radians(1.0))
+    ext = plan(scene, extrinsics=true.ravel().tolist())
+    assert len(ext.grasps) == len(res.grasps)
+    for a, b in zip(res.grasps, ext.grasps, strict=True):
+        assert a["pick"]["z"] == pytest.approx(b["pick"]["z"], abs=0.002)  # height above the table
+        assert a["translation"] == b["translation"]  # the frame does not change the camera-frame pose
+
+
+def test_camera_frame_when_there_is_no_table():
+    scene = render_scene("box", table=False, head=False)
+    res = plan(scene)
+    assert res.grasps, res.reason
+    assert res.frame == "camera"
+    np.testing.assert_allclose(np.array(res.world_from_camera).reshape(4, 4), CAMERA_DOWN)
+    for g in res.grasps:  # camera looking down: world z = -camera z
+        tip_z = g["translation"][2] + g["depth"]
+        assert g["pick"]["z"] == pytest.approx(-tip_z, abs=1e-5)
+
+
+def test_deterministic_for_a_fixed_seed():
+    scene = render_scene("cylinder", thickness=0.024, yaw=1.1, tilt_deg=5)
+    opts = dict(max_edges=60, max_candidates=25)  # small caps: the seed picks the subsample
+    first = plan(scene, seed=3, **opts)
+    again = plan(scene, seed=3, **opts)
+    assert first.grasps and first.grasps == again.grasps
+    assert first.world_from_camera == again.world_from_camera
+    other = plan(scene, seed=4, **opts)
+    assert other.grasps != first.grasps
+
+
+def test_poses_do_not_depend_on_the_pixel_scale():
+    one = render_scene("box", thickness=0.02, yaw=0.3, tilt_deg=8, scale=1)
+    two = render_scene("box", thickness=0.02, yaw=0.3, tilt_deg=8, scale=2)
+    extr = one["world_from_camera"].ravel().tolist()
+    a = plan(one, extrinsics=extr, seed=0)
+    b = plan(two, extrinsics=extr, seed=0)
+    assert a.grasps and b.grasps
+    pose = one["world_from_camera"]
+    across = pose[:3, :3].T @ np.cross([0, 0, 1.0], one["axis"])  # across the handle, camera frame
+    ta = np.array([g["translation"] for g in a.grasps])
+    tb = np.array([g["translation"] for g in b.grasps])
+    for i, g in enumerate(a.grasps[:3]):
+        # Grasps are a sample along the handle: compare each with its nearest counterpart.
+        j = int(np.argmin(np.linalg.norm(tb - ta[i], axis=1)))
+        h = b.grasps[j]
+        assert np.linalg.norm(tb[j] - ta[i]) < 0.01  # within the NMS spacing along the handle
+        assert abs((tb[j] - ta[i]) @ across) < 0.002  # and at the same place across it
+        ra, rb = np.array(g["rotation"]).reshape(3, 3), np.array(h["rotation"]).reshape(3, 3)
+        assert abs(ra[:, 1] @ rb[:, 1]) > math.cos(math.radians(5))  # closing axes agree (as lines)
+        assert h["width"] == pytest.approx(g["width"], abs=0.002)
+        assert h["depth"] == pytest.approx(g["depth"], abs=0.003)
+        assert h["pick"]["z"] == pytest.approx(g["pick"]["z"], abs=0.003)
+        # pixel quantities scale with the image
+        assert h["width_px"] / g["width_px"] == pytest.approx(2.0, abs=0.2)
+    # the best grasp is near the part's centre at both scales
+    assert np.linalg.norm(ta[0] - tb[0]) < 0.01
+
+
+@pytest.mark.parametrize(
+    "case, expect",
+    [
+        ("zero_depth", "no depth reading"),
+        ("nan_depth", "no depth reading"),
+        ("tiny_mask", "too small"),
+        ("flat_mask", "no depth edges"),
+        ("too_wide", "gripper"),
+        ("shape_mismatch", "differ in shape"),
+        ("bad_intrinsics", "intrinsics"),
+    ],
+)
+def test_no_grasp_gives_a_reason_and_never_raises(case, expect):
+    scene = render_scene("box", thickness=0.08 if case == "too_wide" else 0.02, head=False)
+    depth, mask, intr = scene["depth"], scene["mask"], scene["intrinsics"]
+    if case == "zero_depth":
+        depth = np.zeros_like(depth)
+    elif case == "nan_depth":
+        depth = np.full_like(depth, np.nan)
+    elif case == "tiny_mask":
+        mask = np.zeros_like(mask)
+        mask[240:243, 320:323] = True
+    elif case == "flat_mask":
+        mask = np.zeros_like(mask)
+        mask[20:60, 20:60] = True  # a patch of bare table
+    elif case == "shape_mismatch":
+        mask = mask[:-1]
+    elif case == "bad_intrinsics":
+        intr = (0.0, F, 320.0, 240.0)
+    res = planner().plan(GraspRequest(depth, mask, intr, {}))
+    assert res.grasps == []
+    assert expect in res.reason, res.reason
+
+
+@pytest.mark.parametrize(
+    "options, key",
+    [
+        ({"gripper_wdth": 0.05}, "gripper_wdth"),
+        ({"gripper_width": -0.01}, "gripper_width"),
+        ({"gripper_width": "wide"}, "gripper_width"),
+        ({"num_grasps": 0}, "num_grasps"),
+        ({"num_grasps": 2.5}, "num_grasps"),
+        ({"seed": True}, "seed"),
+        ({"friction_coef": 1.5}, "friction_coef"),
+        ({"extrinsics": [1, 0, 0]}, "extrinsics"),
+        ({"extrinsics": (np.eye(4) * 2).ravel().tolist()}, "extrinsics"),
+        ({"score_weights": [1, 1]}, "score_weights"),
+        ({"min_depth_offset": 0.05, "depth_offset": 0.02}, "min_depth_offset"),
+    ],
+)
+def test_bad_options_name_the_key(options, key):
+    with pytest.raises(SpecError) as err:
+        GRASP_PLANNERS.create("antipodal", **options)
+    assert key in str(err.value)
+    assert "[grasp]" in str(err.value)
+
+
+def test_spec_argument_and_resources():
+    with pytest.raises(SpecError, match="no argument"):
+        GRASP_PLANNERS.create("antipodal:fast")
+    p = GRASP_PLANNERS.create("antipodal", num_cpus=0.25, batch_size=4, extrinsics=np.eye(4).tolist())
+    assert p.resources.num_cpus == 0.25 and p.resources.batch_size == 4
+    assert p.info()["options"]["extrinsics"] == tuple(np.eye(4).ravel())
+
+
+def test_grasp_rows_fit_the_record_schema(handle):
+    scene, res = handle
+    pa.array([res.grasps], type=pa.list_(GRASP_STRUCT))  # raises on a missing or mistyped field
+    rec = new_record({"item_id": "scene/0", "intrinsics": list(scene["intrinsics"])}, "grasp")
+    rec.update(grasps=res.grasps, grasp_frame=res.frame, world_from_camera=res.world_from_camera, status="ok")
+    table = records_table([rec])
+    back = table.to_pylist()[0]
+    assert len(back["grasps"]) == len(res.grasps)
+    assert back["grasps"][0]["pick"]["yaw"] == pytest.approx(res.grasps[0]["pick"]["yaw"], abs=1e-6)
+
+
+def test_grasp_stage_reads_depth_and_mask(tmp_path):
+    import cv2
+
+    from schemas.rle import encode_mask
+    from stages.grasp.stage import GraspStage
+
+    scene = render_scene("box", thickness=0.02, yaw=0.2)
+    png = tmp_path / "depth.png"
+    cv2.imwrite(str(png), np.round(scene["depth"] * 1000).astype(np.uint16))
+    zero = tmp_path / "zero.png"
+    cv2.imwrite(str(zero), np.zeros((H, W), np.uint16))
+    rows = []
+    for i, path in enumerate((png, zero)):
+        rec = new_record(
+            {"item_id": f"s/{i}", "depth_path": str(path), "intrinsics": list(scene["intrinsics"])}, "grasp"
+        )
+        rec["mask"] = encode_mask(scene["mask"])
+        rows.append(rec)
+    stage = GraspStage(planner())
+    stage.setup()
+    stage(rows)
+    assert rows[0]["grasps"] and rows[0]["status"] == "pending" and rows[0]["grasp_frame"] == "table_plane"
+    assert rows[0]["grasps"][0]["width"] == pytest.approx(0.02, abs=0.003)  # from the mm PNG
+    assert rows[1]["status"] == "no_grasp" and "no depth reading" in rows[1]["error"]

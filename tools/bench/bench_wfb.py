@@ -85,7 +85,7 @@ def cases(n: int, offset: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
     out = []
     for i in range(n):
         gt = synth_frame(offset + i)
-        for aff in np.unique(gt)[1:]:
+        for aff in np.flatnonzero(np.bincount(gt.ravel(), minlength=8)[1:]) + 1:
             out.append((synth_prediction(gt, int(aff), offset + i), gt == aff))
     return out
 
@@ -133,7 +133,7 @@ def _corpus_chunk(seeds: range) -> tuple[int, float, float]:
     for s in seeds:
         t = time.perf_counter()
         gt = synth_frame(s)
-        affs = [int(a) for a in np.unique(gt)[1:]]
+        affs = [int(a) for a in np.flatnonzero(np.bincount(gt.ravel(), minlength=8)[1:]) + 1]
         preds = {UMD_AFFORDANCES[a]: synth_prediction(gt, a, s) for a in affs}
         synth_s += time.perf_counter() - t
         for v in umd.score_image(preds, gt, "full").values():

@@ -240,3 +240,18 @@ def stage_rows(tmp_path: Any, cases: list[tuple[list[str], str]]) -> list[dict[s
                              for k, o in enumerate(objects)]
         rows.append(rec)
     return rows
+
+
+def make(arg: str, **options: Any) -> NameSegmenter:
+    """Segmenter plugin for pipeline tests: `tests.llm_server:cup/inner body;knife/blade` (object/part
+    pairs it finds; `/grasp` is the bare affordance word of the vlm_only ablation)."""
+    from stages.errors import SpecError
+
+    options.pop("run_detector", None)
+    if options:
+        raise SpecError(f"[segmenter] unknown key {sorted(options)[0]!r} for the names test segmenter")
+    known = set()
+    for pair in filter(None, (p.strip() for p in arg.split(";"))):
+        obj, _, part = pair.partition("/")
+        known.add((obj, part))
+    return NameSegmenter(known)

@@ -37,26 +37,39 @@ def backend_specs(config: RunConfig) -> dict[str, str]:
 
 
 def grounder_options(config: RunConfig, out: Path) -> dict[str, Any]:
-    return {**config.grounding.options, "default_store": str(Path(out) / PROMPT_STORE_DIR)}
+    """The grounding backend's options (`batch_size` is the ground stage's, not the backend's)."""
+    options = {k: v for k, v in config.grounding.options.items() if k != "batch_size"}
+    return {**options, "default_store": str(Path(out) / PROMPT_STORE_DIR)}
 
 
-def build_grounder(config: RunConfig, out: Path) -> Grounder:
+def uses_grounder(config: RunConfig) -> bool:
+    return config.grounding.mode != "vlm_only"
+
+
+def build_grounder(config: RunConfig, out: Path) -> Grounder | None:
+    """The grounder itself (None for vlm_only, which asks no one); under Ray the pipeline passes a proxy
+    to the run's grounder actor instead."""
+    if not uses_grounder(config):
+        return None
     return GROUNDERS.create(config.grounding.backend, **grounder_options(config, out))
 
 
 def build_stage(name: str, config: RunConfig, out: Path, grounder: Grounder | None = None) -> Stage:
-    """One stage with its backend constructed (models load later, in setup())."""
+    """One stage with its backend constructed (models load later, in setup()). `grounder` is shared by
+    the ground and segment stages; without one, each builds its own."""
+    if name in ("ground", "segment") and grounder is None:
+        grounder = build_grounder(config, out)
     if name == "detect":
         detector = DETECTORS.create(config.detector.backend, **config.detector.options)
         return DetectStage(detector, backend_specs(config), config.detector.vocabulary)
     if name == "ground":
-        return GroundStage(grounder or build_grounder(config, out), config.grounding.mode)
+        return GroundStage(grounder, config.grounding.mode)
     if name == "segment":
         options = {**config.segmenter.options, "run_detector": config.detector.backend}
         segmenter = SEGMENTERS.create(config.segmenter.backend, **options)
         return SegmentStage(
             segmenter,
-            grounder or build_grounder(config, out),
+            grounder,
             config.grounding.mode,
             config.grounding.max_reprompts,
         )
@@ -73,12 +86,16 @@ def validate_backends(config: RunConfig, out: Path) -> dict[str, Any]:
     of its config section (`batch_size = N` in [detector], [segmenter], [grounding] or [grasp]) if set.
     """
     out_res = {}
+    grounder = build_grounder(config, out)
     for name in stage_names(config):
-        res = build_stage(name, config, out).resources
+        res = build_stage(name, config, out, grounder).resources
         size = getattr(config, _SECTION_OF[name]).options.get("batch_size")
         if size is not None:
             if not isinstance(size, int) or isinstance(size, bool) or size < 1:
                 raise SpecError(f"[{_SECTION_OF[name]}] batch_size: expected a positive integer, got {size!r}")
             res = replace(res, batch_size=size)
         out_res[name] = res
+    close = getattr(grounder, "close", None)
+    if callable(close):
+        close()
     return out_res

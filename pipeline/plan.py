@@ -13,6 +13,7 @@ from pipeline.actors import named_actor_class
 from pipeline.build import build_stage, stage_names
 from pipeline.config import RunConfig
 from stages.base import Resources
+from stages.ground.base import Grounder
 
 
 def manifest_blocks(items: pa.Table, rows_per_block: int) -> list[pa.Table]:
@@ -41,13 +42,20 @@ def group_resources(group: list[str], resources: dict[str, Resources]) -> Resour
     )
 
 
-def build_dataset(items: pa.Table, config: RunConfig, out: Path, resources: dict[str, Resources]) -> ray.data.Dataset:
+def build_dataset(
+    items: pa.Table,
+    config: RunConfig,
+    out: Path,
+    resources: dict[str, Resources],
+    grounder: Grounder | None = None,
+) -> ray.data.Dataset:
+    """`grounder` (a proxy to the run's grounder actor) is shared by every stage that grounds."""
     ds = ray.data.from_arrow(manifest_blocks(items, config.run.batch_size))
     for group in stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages):
         res = group_resources(group, resources)
         ds = ds.map_batches(
             named_actor_class(group),
-            fn_constructor_args=([partial(build_stage, name, config, out) for name in group],),
+            fn_constructor_args=([partial(build_stage, name, config, out, grounder) for name in group],),
             batch_format="pyarrow",
             batch_size=res.batch_size,
             compute=ray.data.ActorPoolStrategy(min_size=1, max_size=config.run.workers),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import uuid
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -11,7 +12,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from manifests.io import read_manifest
-from pipeline.build import backend_specs, validate_backends
+from pipeline.build import backend_specs, grounder_options, uses_grounder, validate_backends
 from pipeline.config import RunConfig
 from pipeline.records import finalize, remove_partial_shards, write_shard, written_keys
 from pipeline.summary import git_revision, package_versions, record_stats, write_run_json
@@ -64,6 +65,7 @@ def label(
     todo = remaining_items(items, written_keys(out) if resume else set())
     n_records = sum(len(t) for t in todo.column("tasks").to_pylist())
 
+    from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
     from pipeline.plan import build_dataset, record_batches
     from pipeline.ray_runtime import cluster_info, connect
 
@@ -73,13 +75,23 @@ def label(
     t1 = time.perf_counter()
     written = 0
     show = config.run.progress if progress is None else progress
-    with tqdm(total=n_records, desc="labelling", unit="rec", disable=not show, dynamic_ncols=True) as bar:
-        if len(todo):
-            for batch in record_batches(build_dataset(todo, config, out, resources)):
-                if len(batch):
-                    write_shard(out, finalize(batch))
-                    written += len(batch)
-                    bar.update(len(batch))
+    # One grounder per run, in front of the prompt store: every worker asks it through a proxy.
+    actor = None
+    if uses_grounder(config) and len(todo):
+        actor = start_grounder_actor(uuid.uuid4().hex[:12], config.grounding.backend, grounder_options(config, out))
+    usage: dict[str, Any] = {}
+    try:
+        with tqdm(total=n_records, desc="labelling", unit="rec", disable=not show, dynamic_ncols=True) as bar:
+            if len(todo):
+                grounder = RemoteGrounder(actor) if actor is not None else None
+                for batch in record_batches(build_dataset(todo, config, out, resources, grounder)):
+                    if len(batch):
+                        write_shard(out, finalize(batch))
+                        written += len(batch)
+                        bar.update(len(batch))
+    finally:
+        if actor is not None:
+            usage = stop_grounder_actor(actor)
     wall = time.perf_counter() - t1
     summary = {
         "out": str(out),
@@ -98,6 +110,7 @@ def label(
             "records_per_s": round(written / wall, 3) if wall > 0 else 0.0,
         },
         "records": record_stats(out),
+        "grounding_usage": usage,
         "backends": backend_specs(config),
         "config": config.to_dict(),
         "versions": package_versions(),

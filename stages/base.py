@@ -77,11 +77,13 @@ class Stage:
             before = [sum(r["stage_ms"].values()) for r in pending]
             start = time.perf_counter()
             self._process_isolated(pending)
-            per_row = (time.perf_counter() - start) * 1000.0 / len(pending)
-            for r, b in zip(pending, before, strict=True):
-                # Time a stage booked to another stage (e.g. part prompts during segmentation) is not its own.
-                moved = sum(r["stage_ms"].values()) - b
-                r["stage_ms"][self.name] = r["stage_ms"].get(self.name, 0.0) + max(per_row - moved, 0.0)
+            elapsed = (time.perf_counter() - start) * 1000.0
+            # Time a stage booked to another stage (e.g. part prompts during segmentation) is not its own;
+            # what remains is shared evenly by the batch's rows.
+            moved = sum(sum(r["stage_ms"].values()) - b for r, b in zip(pending, before, strict=True))
+            per_row = max(elapsed - moved, 0.0) / len(pending)
+            for r in pending:
+                r["stage_ms"][self.name] = r["stage_ms"].get(self.name, 0.0) + per_row
         return batch
 
     def _process_isolated(self, rows: Batch) -> None:

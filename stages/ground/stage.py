@@ -27,17 +27,21 @@ def record_grounding_error(row: dict, exc: GroundingError) -> None:
 class GroundStage(Stage):
     name = "ground"
 
-    def __init__(self, grounder: Grounder, mode: str = "full"):
+    def __init__(self, grounder: Grounder | None, mode: str = "full"):
         if mode not in MODES:
             raise ValueError(f"[grounding] mode must be one of {MODES}, got {mode!r}")
+        if grounder is None and mode != "vlm_only":
+            raise ValueError(f"grounding mode {mode!r} needs a grounder")
         self.grounder = grounder
         self.mode = mode
 
     def setup(self) -> None:
-        self.grounder.setup()
+        if self.grounder is not None:
+            self.grounder.setup()
 
     def info(self) -> dict:
-        return {"grounding": {**self.grounder.info(), "mode": self.mode}}
+        about = self.grounder.info() if self.grounder is not None else {}
+        return {"grounding": {**about, "mode": self.mode}}
 
     def process(self, rows: Batch) -> None:
         for row in rows:

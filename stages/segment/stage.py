@@ -30,9 +30,11 @@ class _PartSearch:
 class SegmentStage(Stage):
     name = "segment"
 
-    def __init__(self, segmenter: Segmenter, grounder: Grounder, mode: str = "full", max_reprompts: int = 2):
+    def __init__(self, segmenter: Segmenter, grounder: Grounder | None, mode: str = "full", max_reprompts: int = 2):
         if mode not in MODES:
             raise ValueError(f"[grounding] mode must be one of {MODES}, got {mode!r}")
+        if grounder is None and mode != "vlm_only":
+            raise ValueError(f"grounding mode {mode!r} needs a grounder")
         if max_reprompts < 0:
             raise ValueError("[grounding] max_reprompts must be >= 0")
         self.segmenter = segmenter
@@ -44,7 +46,8 @@ class SegmentStage(Stage):
 
     def setup(self) -> None:
         self.segmenter.setup()
-        self.grounder.setup()
+        if self.grounder is not None:
+            self.grounder.setup()
         self._info = {"segmenter": self.segmenter.info(), "max_reprompts": self.max_reprompts}
 
     def info(self) -> dict:

@@ -97,7 +97,7 @@ def _pipeline_uses_the_grounder_actor() -> bool:
 
 # The session's Ray workers started before this test sets the key; the grounder actor gets the driver's key
 # as an argument (pipeline/grounder_actor.py). Until the pipeline creates that actor, this cannot pass.
-@pytest.mark.skipif(not _pipeline_uses_the_grounder_actor(), reason="the pipeline does not create the grounder actor yet")
+@pytest.mark.skipif(not _pipeline_uses_the_grounder_actor(), reason="the pipeline has no grounder actor yet")
 def test_the_api_key_lands_in_no_file_under_out(ray_local, server, tmp_path, monkeypatch):
     monkeypatch.setenv("OPENAI_API_KEY", SECRET)
     monkeypatch.setenv("OPENAI_BASE_URL", server.base_url)

@@ -71,6 +71,7 @@ def test_requests_are_the_distinct_prompts_and_a_rerun_sends_none(ray_local, ser
     summary = label(manifest, out, config({"base_url": server.base_url}))
     prompts = server.prompts()
     assert len(prompts) == len(set(prompts)) == expected  # 119 + 34, for 3,500 records
+    assert summary["grounding_usage"]["requests"] == expected
     records = read_records(out)
     assert len(records) == 500 * len(TASKS)
     by_status = summary["records"]["by_status"]
@@ -78,26 +79,17 @@ def test_requests_are_the_distinct_prompts_and_a_rerun_sends_none(ray_local, ser
     assert set(by_status) == {"ok", "no_object"}
     server.requests.clear()
     out2 = tmp_path / "out2"
-    label(manifest, out2, config({"base_url": server.base_url, "store": str(out / "prompt-store")}))
-    assert server.requests == []
+    summary2 = label(manifest, out2, config({"base_url": server.base_url, "store": str(out / "prompt-store")}))
+    assert server.requests == [] and summary2["grounding_usage"]["requests"] == 0
+    assert summary2["grounding_usage"]["store_hits"] == expected
     again = read_records(out2)
     key = lambda t: sorted(zip(t["item_id"].to_pylist(), t["task"].to_pylist(), t["part"].to_pylist(),  # noqa: E731
                                t["status"].to_pylist(), strict=True))
     assert key(again) == key(records)
 
 
-def _pipeline_uses_the_grounder_actor() -> bool:
-    import inspect
-
-    import pipeline.plan
-    import pipeline.run
-
-    return any("start_grounder_actor" in inspect.getsource(m) for m in (pipeline.plan, pipeline.run))
-
-
-# The session's Ray workers started before this test sets the key; the grounder actor gets the driver's key
-# as an argument (pipeline/grounder_actor.py). Until the pipeline creates that actor, this cannot pass.
-@pytest.mark.skipif(not _pipeline_uses_the_grounder_actor(), reason="the pipeline has no grounder actor yet")
+# The session's Ray workers started before this test sets the key: the run's grounder actor gets the driver's
+# key as an argument (pipeline/grounder_actor.py), never through options, config or files.
 def test_the_api_key_lands_in_no_file_under_out(ray_local, server, tmp_path, monkeypatch):
     monkeypatch.setenv("OPENAI_API_KEY", SECRET)
     monkeypatch.setenv("OPENAI_BASE_URL", server.base_url)

@@ -126,35 +126,47 @@ def side_by_side(name: str, data: list[tuple[np.ndarray, np.ndarray]], repeats: 
         raise SystemExit(1)
 
 
-def _corpus_chunk(seeds: range) -> tuple[int, float, float]:
-    """Synthesize and score frames `seeds` (as the corpus scorer's umd.score_image does per image)."""
+def _corpus_chunk(seeds: range) -> tuple[int, float, float, float]:
+    """Synthesize and score frames `seeds` (as the corpus scorer's umd.score_image does per image).
+
+    Returns (pairs scored, sum of scores, CPU s synthesizing, CPU s scoring): CPU time, not wall time,
+    so that the split stays meaningful on a machine shared with other jobs.
+    """
     cv2.setNumThreads(1)
-    n, total, synth_s = 0, 0.0, 0.0
+    n, total, synth_cpu, score_cpu = 0, 0.0, 0.0, 0.0
     for s in seeds:
-        t = time.perf_counter()
+        t = time.process_time()
         gt = synth_frame(s)
         affs = [int(a) for a in np.flatnonzero(np.bincount(gt.ravel(), minlength=8)[1:]) + 1]
         preds = {UMD_AFFORDANCES[a]: synth_prediction(gt, a, s) for a in affs}
-        synth_s += time.perf_counter() - t
+        t2 = time.process_time()
         for v in umd.score_image(preds, gt, "full").values():
             if v is not None:
                 n += 1
                 total += v
-    return n, total, synth_s
+        t3 = time.process_time()
+        synth_cpu += t2 - t
+        score_cpu += t3 - t2
+    return n, total, synth_cpu, score_cpu
 
 
 def corpus(frames: int, workers: int, chunk: int = 200) -> None:
     chunks = [range(i, min(i + chunk, frames)) for i in range(0, frames, chunk)]
+    load0 = os.getloadavg()[0]
     t = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         parts = list(pool.map(_corpus_chunk, chunks))
     wall = time.perf_counter() - t
     n = sum(p[0] for p in parts)
-    synth = sum(p[2] for p in parts)
+    synth, score = sum(p[2] for p in parts), sum(p[3] for p in parts)
     print(f"corpus: {frames} synthesized 640x480 frames, {n} (image, affordance) pairs, {workers} processes")
     print(
-        f"  wall {wall:.1f} s (of which synthesizing maps ~{synth / workers:.1f} s), "
-        f"{wall / frames * 1e3:.2f} ms per frame, mean WFb {sum(p[1] for p in parts) / n:.3f}"
+        f"  wall {wall:.1f} s ({wall / frames * 1e3:.2f} ms per frame; load average {load0:.1f} -> "
+        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores), mean WFb {sum(p[1] for p in parts) / n:.3f}"
+    )
+    print(
+        f"  CPU: scoring {score:.1f} s ({score / n * 1e3:.2f} ms per pair, {score / frames * 1e3:.2f} ms per frame), "
+        f"synthesizing maps {synth:.1f} s; scoring alone on {workers} free cores: ~{score / workers:.1f} s wall"
     )
 
 

@@ -171,14 +171,16 @@ def test_no_finger_footprint_collides_with_the_depth(handle):
         a = np.array([math.cos(g["angle"]), math.sin(g["angle"])])
         b = np.array([-a[1], a[0]])
         z_ref = g["translation"][2]
-        half, fw, fh = GRIPPER / 2 * fx / z_ref, FINGER_W * fx / z_ref, FINGER_H * fx / z_ref
-        for sign in (-1, 1):
-            s = sign * np.arange(half + 1.0, half + fw - 0.5, 0.5)
-            t = np.arange(-fh / 2 + 0.5, fh / 2 - 0.5, 0.5)
-            uu = np.rint(u0 + s[:, None] * a[0] + t[None, :] * b[0]).astype(int)
-            vv = np.rint(v0 + s[:, None] * a[1] + t[None, :] * b[1]).astype(int)
-            under = depth[vv, uu]
-            assert (under >= tip).all(), f"finger footprint hits depth {under.min():.4f} < tip {tip:.4f}"
+        fh = FINGER_H * fx / z_ref
+        s = np.arange(-(GRIPPER / 2 + FINGER_W) * fx / 0.4, (GRIPPER / 2 + FINGER_W) * fx / 0.4, 0.5)
+        t = np.linspace(-fh / 2, fh / 2, 5)
+        uu = np.rint(u0 + s[:, None] * a[0] + t[None, :] * b[0]).astype(int)
+        vv = np.rint(v0 + s[:, None] * a[1] + t[None, :] * b[1]).astype(int)
+        d = depth[vv, uu]
+        lateral = np.abs(s)[:, None] * d / fx  # metres from the centre of the surface seen there
+        under = (lateral > GRIPPER / 2 + 0.001) & (lateral < GRIPPER / 2 + FINGER_W - 0.001)
+        assert under.any()
+        assert (d[under] >= tip).all(), f"a finger hits depth {d[under].min():.4f} < tip {tip:.4f}"
 
 
 def test_top_down_pick_in_the_configured_world_frame():

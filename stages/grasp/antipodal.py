@@ -56,7 +56,7 @@ class AntipodalPlanner:
     def _plan(self, request: GraspRequest) -> GraspResult:
         opts = self.options
         depth = np.asarray(request.depth, dtype=np.float32)
-        mask = np.asarray(request.mask).astype(bool)
+        mask = np.asarray(request.mask, dtype=bool)
         intr = tuple(float(v) for v in request.intrinsics)
         if len(intr) != 4:
             raise NoGrasp(f"intrinsics must be [fx, fy, cx, cy], got {list(request.intrinsics)}")

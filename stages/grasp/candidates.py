@@ -10,6 +10,7 @@ crop around the mask, large enough for the open fingers.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -59,9 +60,9 @@ def make_view(
     if depth.ndim != 2 or mask.shape != depth.shape:
         raise NoGrasp(f"depth {depth.shape} and mask {mask.shape} differ in shape")
     fx, fy, cx, cy = (float(v) for v in intrinsics)
-    if not (fx > 0 and fy > 0 and np.isfinite([fx, fy, cx, cy]).all()):
+    if not (fx > 0 and fy > 0 and all(math.isfinite(v) for v in (fx, fy, cx, cy))):
         raise NoGrasp(f"bad intrinsics {list(intrinsics)}")
-    mask = mask.astype(bool)
+    mask = np.asarray(mask, dtype=bool)
     mask_u8 = mask.view(np.uint8)
     bx, by, bw, bh = cv2.boundingRect(mask_u8)
     area = int(cv2.countNonZero(mask_u8[by : by + bh, bx : bx + bw])) if bw and bh else 0
@@ -74,7 +75,7 @@ def make_view(
         raise NoGrasp("no depth reading on the part mask (all zero or NaN)")
     if n_valid < max(opts.min_mask_px // 2, 0.2 * area):
         raise NoGrasp(f"too few depth readings on the part mask ({n_valid} of {area} px)")
-    z_near = float(cv2.minMaxLoc(np.nan_to_num(box_depth, nan=0.0, posinf=0.0), mask=in_mask)[0])
+    z_near = float(cv2.minMaxLoc(box_depth, mask=in_mask)[0])  # masked-out NaNs are ignored
     reach = np.hypot(0.5 * opts.gripper_width + opts.finger_width, 0.5 * opts.finger_height)
     margin = int(np.ceil(reach * max(fx, fy) / z_near)) + 4
     h, w = depth.shape
@@ -106,10 +107,10 @@ def make_view(
     gu[inner] = cv2.Sobel(zs_in, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
     gv[inner] = cv2.Sobel(zs_in, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
     near = cv2.dilate(part.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
-    mom = cv2.moments(part.view(np.uint8), binaryImage=True)
-    cu, cv_ = mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]
-    # The farthest bbox corner bounds the mask's largest distance from its centroid.
+    mom = cv2.moments(mask_u8[by : by + bh, bx : bx + bw], binaryImage=True)
     bu0, bv0 = bx - big_x0, by - big_y0
+    cu, cv_ = bu0 + mom["m10"] / mom["m00"], bv0 + mom["m01"] / mom["m00"]
+    # The farthest bbox corner bounds the mask's largest distance from its centroid.
     radius = max(np.hypot(max(cu - bu0, bu0 + bw - 1 - cu), max(cv_ - bv0, bv0 + bh - 1 - cv_)), 1.0)
     return DepthView(
         z,

@@ -1,7 +1,9 @@
 """Grasp depth, finger collision and jaw closing for many candidate axes at once.
 
 For each candidate (a centre and a closing axis in the image) the two fingers are modelled as boxes of
-finger_width x finger_height (m) seen from the camera. The fingertip depth is `depth_offset` below the
+finger_width x finger_height (m) that reach along the approach (the camera's z) down to the fingertips,
+at gripper_width / 2 from the centre; a surface point is under a finger when its own depth puts it
+there. The fingertip depth is `depth_offset` below the
 top of the part, raised until the open fingers clear the nearest surface under their footprints by
 `clearance`. The jaws then close along the axis over the depth image: a jaw stops at the first pixel
 under its pad that is nearer than the fingertips. Those pixels are the contacts; their depth-gradient
@@ -74,10 +76,9 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     z_c = np.maximum(view.z[(cv_ + 0.5).astype(np.intp), (cu + 0.5).astype(np.intp)], view.z_near)
     f_ax = 1.0 / np.sqrt((au / fx) ** 2 + (av / fy) ** 2)  # px per (m / depth) along the axis
     f_pp = 1.0 / np.sqrt((av / fx) ** 2 + (au / fy) ** 2)  # ... and along the pad
-    half = (0.5 * opts.gripper_width) * f_ax / z_c
-    fw = np.maximum(opts.finger_width * f_ax / z_c, 1.0)
     off = PAD_ROWS[None, :] * (opts.finger_height * f_pp / z_c).astype(np.float32)[:, None]  # (M, K)
-    smax = int(np.ceil((half + fw).max()))
+    outer = 0.5 * opts.gripper_width + opts.finger_width  # the fingers' outer faces (m from the centre)
+    smax = int(np.ceil(outer * f_ax.max() / view.z_near))
     s = np.arange(-smax, smax + 1, dtype=np.float32)
 
     # (M, K, S) sample pixels; +0.5 then truncation rounds (positions are >= 0 in the padded crop).
@@ -90,15 +91,20 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     np.clip(flat, 0, h * w - 1, out=flat)  # a no-op: the crop's margin covers the fingers' reach
     zq = view.z.ravel()[flat]
 
+    # Each sample's surface point, metres from the grasp centre along the axis: the fingers (vertical
+    # prisms along the approach) hold [gripper_width / 2, + finger_width] at every depth, so whether a
+    # pixel is under a finger or between the jaws depends on its own depth.
     abs_s = np.abs(s)
-    opening = abs_s < half[:, None]  # (M, S)
-    footprint = (abs_s >= half[:, None]) & (abs_s <= (half + fw)[:, None])
-    z_floor = np.where(footprint, zq.min(axis=1), np.inf).min(axis=1)
+    lateral = zq * abs_s
+    lateral /= f_ax.astype(np.float32)[:, None, None]
+    inner = np.float32(0.5 * opts.gripper_width)
+    finger = (lateral >= inner) & (lateral <= np.float32(outer))
+    z_floor = np.where(finger, zq, np.inf).min(axis=(1, 2))
     z_top = np.where(abs_s <= 0.5 * length[:, None], zq[:, MID, :], np.inf).min(axis=1).astype(np.float64)
     tip = np.minimum(z_top + opts.depth_offset, z_floor - opts.clearance)
 
     occ = zq < tip.astype(np.float32)[:, None, None]
-    occ &= opening[:, None, :]  # occupancy between the open jaws, (M, K, S)
+    occ &= lateral < inner  # occupancy between the open jaws, (M, K, S)
     row_hit = occ.any(axis=2)  # (M, K)
     first = np.argmax(occ, axis=2)  # first occupied step per pad row, from jaw 1
     last = (len(s) - 1) - np.argmax(occ[:, :, ::-1], axis=2)

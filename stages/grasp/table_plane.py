@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 CAMERA_DOWN = np.diag([1.0, -1.0, -1.0, 1.0])  # world_from_camera when nothing better is known
-MAX_POINTS = 4_000
+MAX_POINTS = 3_000
 
 
 @dataclass(frozen=True)

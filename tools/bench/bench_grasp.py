@@ -9,13 +9,15 @@ noise-free rendering.
 
 Evaluation, the same for both samplers, from each proposal's centre pixel, image angle and fingertip
 depth only (nothing either sampler computed about contacts is trusted):
-  - the jaws open to gripper_width at the fingertip depth and close along the axis on the tool's
-    noise-free depth; the first tool pixels nearer than the fingertips are the contacts;
+  - the fingers are prisms along the camera's z down to the fingertip depth, their inner faces
+    gripper_width / 2 from the centre, so a surface point is between the jaws or under a finger by
+    its own depth; the jaws close along the axis on the tool's noise-free depth and the first tool
+    points nearer than the fingertips are the contacts;
   - contact normals are the outward normals of the tool's cross-section at the fingertip depth
     (the occupancy slice, Gaussian-weighted in a 9x9 window): geometry, not depth gradients;
   - `force closure`: both normals within the friction cone (mu = 0.5) of the line between the contacts;
-  - `valid`: force closure, and the open fingers (finger_width x finger_height boxes) clear every
-    surface (table included) at the fingertip depth, and both contacts on the handle.
+  - `valid`: force closure, and the open fingers (finger_width x finger_height) clear every surface
+    (table included) above the fingertip depth, and both contacts on the handle.
 Timing: milliseconds per mask for the whole call (the planner's includes its table-plane fit, 6-DoF
 poses and picks; the reference's includes its ranking), best of `--repeat` runs, on the same machine in
 the same process.
@@ -136,7 +138,8 @@ def render(meshes, world_from_camera):
 
 
 def make_scene(rng: np.random.Generator) -> dict:
-    """One tool on a table. Mesh 0 = table, 1 = handle (the part), 2 = head or blade."""
+    """One tool on a table. Mesh 0 = table, 1 = handle (the part), 2 = head or blade, 3 = a box beside
+    the handle in half of the scenes."""
     yaw = rng.uniform(-np.pi, np.pi)
     length = rng.uniform(0.10, 0.16)
     off = rng.uniform(-0.05, 0.05, 2)
@@ -157,8 +160,16 @@ def make_scene(rng: np.random.Generator) -> dict:
     else:
         size = (rng.uniform(0.08, 0.12), rng.uniform(0.02, 0.04), 0.002)
         head = _box(size, end + direction * size[0] / 2 + [0, 0, 0.001], yaw)
+    meshes = [table, handle, head]
+    if rng.random() < 0.5:  # clutter: a box beside the handle, 1.5-4 cm from its side
+        side = np.array([-np.sin(yaw), np.cos(yaw), 0.0]) * rng.choice([-1, 1])
+        gap = thickness / 2 + rng.uniform(0.015, 0.04) + 0.02
+        centre = np.array([off[0], off[1], 0.0]) + side * gap + direction * rng.uniform(-0.03, 0.03)
+        meshes.append(
+            _box((0.05, 0.04, rng.uniform(0.02, 0.05)), centre + [0, 0, 0.025], yaw + rng.uniform(-0.5, 0.5))
+        )
     pose = camera_pose(rng.uniform(0.5, 0.8), np.deg2rad(rng.uniform(0, 25)), rng.uniform(-np.pi, np.pi))
-    depth, index = render([table, handle, head], pose)
+    depth, index = render(meshes, pose)
     noisy = depth + rng.normal(0, 0.001, depth.shape).astype(np.float32)
     observed = np.round(np.where(depth > 0, noisy, 0) * 1000) / 1000
     tool = np.where(index >= 1, depth, np.inf).astype(np.float32)
@@ -283,19 +294,23 @@ def _slice_normal(tool: np.ndarray, u: float, v: float, tip: float) -> np.ndarra
 
 
 def evaluate(scene: dict, u: float, v: float, theta: float, tip: float) -> tuple[bool, bool]:
-    """(force closure, valid) of one proposal: centre pixel (u, v), image angle, fingertip depth."""
+    """(force closure, valid) of one proposal: centre pixel (u, v), image angle, fingertip depth.
+
+    The fingers are prisms along the camera's z down to `tip`, their inner faces gripper_width / 2
+    from the centre: a surface point is between the jaws or under a finger by its own depth."""
     tool, true = scene["tool"], scene["true"]
     a = np.array([np.cos(theta), np.sin(theta)])
     p = np.array([-a[1], a[0]])
     f_ax = 1.0 / np.sqrt((a[0] / FX) ** 2 + (a[1] / FY) ** 2)
     f_pp = 1.0 / np.sqrt((p[0] / FX) ** 2 + (p[1] / FY) ** 2)
-    half = 0.5 * GRIPPER_WIDTH * f_ax / tip
-    s = np.arange(-half, half + 1e-9, 0.25)
+    reach = (0.5 * GRIPPER_WIDTH + FINGER_WIDTH) * f_ax / 0.3  # px, for surfaces as near as 0.3 m
+    s = np.arange(-reach, reach + 1e-9, 0.25)
     pu, pv = u + s * a[0], v + s * a[1]
     iu, iv = np.rint(pu).astype(int), np.rint(pv).astype(int)
     if iu.min() < 0 or iv.min() < 0 or iu.max() >= W or iv.max() >= H:
         return False, False
-    occ = tool[iv, iu] < tip
+    zt = tool[iv, iu]
+    occ = (zt < tip) & (np.abs(s) * zt / f_ax < 0.5 * GRIPPER_WIDTH)
     if not occ.any():
         return False, False
     i1, i2 = int(np.argmax(occ)), len(occ) - 1 - int(np.argmax(occ[::-1]))
@@ -307,16 +322,17 @@ def evaluate(scene: dict, u: float, v: float, theta: float, tip: float) -> tuple
     m2 = np.array([n2[0] * FX, n2[1] * FY])
     cos_a = np.cos(np.arctan(MU))
     fc = (-(m1 @ e) / np.linalg.norm(m1) >= cos_a) and ((m2 @ e) / np.linalg.norm(m2) >= cos_a)
-    # open fingers against every surface at the fingertip depth
-    fw = max(FINGER_WIDTH * f_ax / tip, 1.0)
+    # the fingers against every surface (table included), across the finger height
     fh = FINGER_HEIGHT * f_pp / tip
-    ss = np.concatenate([np.arange(-half - fw, -half + 1e-9, 0.5), np.arange(half, half + fw + 1e-9, 0.5)])
     tt = np.linspace(-fh / 2, fh / 2, 9)
-    fu = np.rint(u + ss[:, None] * a[0] + tt[None, :] * p[0]).astype(int)
-    fv = np.rint(v + ss[:, None] * a[1] + tt[None, :] * p[1]).astype(int)
+    fu = np.rint(u + s[:, None] * a[0] + tt[None, :] * p[0]).astype(int)
+    fv = np.rint(v + s[:, None] * a[1] + tt[None, :] * p[1]).astype(int)
     if fu.min() < 0 or fv.min() < 0 or fu.max() >= W or fv.max() >= H:
         return bool(fc), False
-    free = bool((true[fv, fu] >= tip).all())
+    d = true[fv, fu]
+    lateral = np.abs(s)[:, None] * d / f_ax
+    under = (lateral >= 0.5 * GRIPPER_WIDTH) & (lateral <= 0.5 * GRIPPER_WIDTH + FINGER_WIDTH)
+    free = bool((d[under] >= tip).all())
     part = cv2.dilate(scene["mask"].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     on_part = part[iv[i1], iu[i1]] and part[iv[i2], iu[i2]]
     return bool(fc), bool(fc and free and on_part)
@@ -334,73 +350,84 @@ def _best_ms(fn, repeat: int):
     return best * 1000.0, out
 
 
+def _fraction(evs: list[tuple[bool, bool]], k: int) -> float:
+    return float(np.mean([e[k] for e in evs])) if evs else float("nan")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--repeat", type=int, default=3, help="timing: best of this many runs per mask")
+    ap.add_argument("--repeat", type=int, default=5, help="timing: best of this many runs per mask")
     ap.add_argument("--top-k", type=int, default=10, help="proposals kept per mask by both")
     ap.add_argument("--dexnet-samples", type=int, default=100, help="Dex-Net num_samples before ranking")
     args = ap.parse_args()
     cv2.setNumThreads(1)
 
     rng = np.random.default_rng(args.seed)
-    planner = GRASP_PLANNERS.create(
-        "antipodal",
+    common = dict(
         gripper_width=GRIPPER_WIDTH,
         friction_coef=MU,
         finger_width=FINGER_WIDTH,
         finger_height=FINGER_HEIGHT,
         num_grasps=args.top_k,
     )
-    stats = {"antipodal": [], "dexnet": []}
+    planner = GRASP_PLANNERS.create("antipodal", **common)
+    stats: dict[str, list] = {"antipodal": [], "antipodal+plane": [], "dexnet": []}
     for i in range(args.scenes):
         scene = make_scene(rng)
         depth, mask = scene["depth"], scene["mask"]
+        with_extrinsics = GRASP_PLANNERS.create(
+            "antipodal", extrinsics=scene["world_from_camera"].ravel().tolist(), **common
+        )
+        request = GraspRequest(depth, mask, (FX, FY, CX, CY), {"depth_path": f"scene-{i}"})
 
-        def ours(depth=depth, mask=mask, i=i):
-            row = {"depth_path": f"scene-{i}"}
-            planner._planes.clear()  # time the plane fit on every call
-            return planner.plan(GraspRequest(depth, mask, (FX, FY, CX, CY), row))
+        def ours_plane(request=request):
+            planner._planes.clear()  # fit the table plane on every call (a run fits it once per image)
+            return planner.plan(request)
 
         def ref(depth=depth, mask=mask, i=i):
-            return dexnet_policy(
-                depth, mask, np.random.RandomState(args.seed + i), args.dexnet_samples, args.top_k
-            )
+            rs = np.random.RandomState(args.seed + i)
+            return dexnet_policy(depth, mask, rs, args.dexnet_samples, args.top_k)
 
-        ms_o, res = _best_ms(ours, args.repeat)
+        ms_e, res = _best_ms(lambda p=with_extrinsics, r=request: p.plan(r), args.repeat)
+        ms_p, res_p = _best_ms(ours_plane, args.repeat)
         ms_r, grasps = _best_ms(ref, args.repeat)
+        assert [g["translation"] for g in res.grasps] == [g["translation"] for g in res_p.grasps]
         ev_o = [
-            evaluate(
-                scene, g["center_px"][0], g["center_px"][1], g["angle"], g["translation"][2] + g["depth"]
-            )
-            for g in res.grasps
+            evaluate(scene, *g["center_px"], g["angle"], g["translation"][2] + g["depth"]) for g in res.grasps
         ]
         ev_r = [evaluate(scene, g[0][1], g[0][0], g[1], g[2]) for g in grasps]
-        stats["antipodal"].append((ms_o, ev_o))
+        stats["antipodal"].append((ms_e, ev_o))
+        stats["antipodal+plane"].append((ms_p, ev_o))
         stats["dexnet"].append((ms_r, ev_r))
         print(
-            f"scene {i:2d}: mask {int(mask.sum()):5d} px  antipodal {ms_o:7.1f} ms {len(ev_o):3d} grasps "
-            f"fc {np.mean([e[0] for e in ev_o]) if ev_o else float('nan'):.2f}  |  dexnet {ms_r:7.1f} ms "
-            f"{len(ev_r):3d} grasps fc {np.mean([e[0] for e in ev_r]) if ev_r else float('nan'):.2f}"
+            f"scene {i:2d}: mask {int(mask.sum()):5d} px | antipodal {ms_e:5.1f} ms (+plane {ms_p:5.1f}) "
+            f"{len(ev_o):2d} grasps fc {_fraction(ev_o, 0):.2f} valid {_fraction(ev_o, 1):.2f} | "
+            f"dexnet {ms_r:5.1f} ms {len(ev_r):2d} grasps "
+            f"fc {_fraction(ev_r, 0):.2f} valid {_fraction(ev_r, 1):.2f}"
             + ("" if res.grasps else f"  (antipodal: {res.reason})")
         )
 
     print()
-    print(
-        f"{'sampler':<10} {'ms/mask mean':>12} {'median':>8} {'proposals':>10} {'force closure':>14} {'valid':>7}"
-    )
+    print(f"{'':<16} {'ms/mask mean':>12} {'median':>7} {'proposals':>9} {'force closure':>13} {'valid':>6}")
     summary = {}
     for name, rows in stats.items():
         ms = np.array([r[0] for r in rows])
         evs = [e for r in rows for e in r[1]]
-        fc = np.mean([e[0] for e in evs]) if evs else float("nan")
-        ok = np.mean([e[1] for e in evs]) if evs else float("nan")
-        summary[name] = (ms.mean(), np.median(ms), fc, ok)
-        print(f"{name:<10} {ms.mean():12.2f} {np.median(ms):8.2f} {len(evs):10d} {fc:14.3f} {ok:7.3f}")
-    o, r = summary["antipodal"], summary["dexnet"]
+        summary[name] = (ms.mean(), np.median(ms), _fraction(evs, 0), _fraction(evs, 1))
+        print(
+            f"{name:<16} {ms.mean():12.2f} {np.median(ms):7.2f} {len(evs):9d} "
+            f"{summary[name][2]:13.3f} {summary[name][3]:6.3f}"
+        )
+    r = summary["dexnet"]
     print()
-    print(f"speed-up (dexnet ms / antipodal ms): mean {r[0] / o[0]:.1f}x, median {r[1] / o[1]:.1f}x")
+    for name in ("antipodal", "antipodal+plane"):
+        o = summary[name]
+        print(
+            f"speed-up of {name} over dexnet (ms ratio): mean {r[0] / o[0]:.1f}x, median {r[1] / o[1]:.1f}x"
+        )
+    o = summary["antipodal"]
     print(
         f"force-closure fraction: antipodal {o[2]:.3f} vs dexnet {r[2]:.3f}; valid {o[3]:.3f} vs {r[3]:.3f}"
     )

@@ -11,12 +11,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from llm_server import LLMServer, PaperBrain
 from pycocotools.coco import COCO
 
 from pipeline.config import load_config
 from pipeline.records import read_records
 from pipeline.run import label
 from schemas.rle import decode_mask
+from schemas.vocab import UMD_CATEGORIES, umd_tasks
 from tests.helpers.umd_data import gt_mask, make_umd
 from tools.audit import build_report
 from tools.export.coco import export_coco
@@ -72,3 +74,25 @@ def test_coco_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:
         got = coco.annToMask(ann).astype(bool)
         assert np.array_equal(got, decode_mask(rec["mask"]))
         assert np.array_equal(got, gt_mask(rec["label_path"], rec["task"]))  # the gt segmenter's mask
+
+
+def test_report_of_an_llm_run_shows_its_prompts(ray_local, tmp_path: Path, monkeypatch) -> None:
+    """The grounder asks a real (loopback) chat server; the report reads the run's prompt store."""
+    table = {(c, t): ["handle" if "grasp" in t else "body"] for c in UMD_CATEGORIES for t in umd_tasks(c)}
+    _, manifest = make_umd(tmp_path, scenes=1, seed=5)
+    monkeypatch.setenv("OPENAI_API_KEY", "test-key")
+    out = tmp_path / "out"
+    with LLMServer(PaperBrain(table)) as srv:
+        cfg = {**OFFLINE, "grounding": {"backend": "openai:test-model", "base_url": srv.base_url}}
+        cfg["grasp"] = {"backend": "none"}
+        label(manifest, out, load_config(None, cfg))
+    records = read_records(out).to_pylist()
+    keys = [k for r in records for k in r["prompt_keys"] or []]
+    assert keys, records
+    assert all(r["status"] == "ok" for r in records), [
+        (r["item_id"], r["status"], r["error"]) for r in records
+    ]
+    html = build_report(out, tmp_path / "report", sample=None, progress=False).read_text(encoding="utf-8")
+    assert f"{len(keys)} of {len(keys)} keys found" in html
+    assert html.count('<details class="prompt">') == len(keys)
+    assert "Your task is to" in html and "LLM: grounding_usage" in html

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -49,6 +50,18 @@ def test_retry_after_ms_wins_over_retry_after(server):
     server.push(Reply(status=429, body={}, headers={"retry-after-ms": "250", "Retry-After": "9"}))
     client(server, waits).complete(BODY)
     assert waits == [0.25]
+
+
+def test_a_retry_after_past_the_cap_falls_back_to_backoff(server):
+    waits: list[float] = []
+    server.push(Reply(status=429, body={}, headers={"Retry-After": "86400"}))
+    client(server, waits, backoff_s=0.5, max_retry_after_s=60).complete(BODY)
+    assert waits == [0.5]
+
+
+def test_the_key_is_only_in_the_authorization_header(server):
+    client(server).complete(BODY)
+    assert "sk-test-secret" not in json.dumps(server.requests[0])
 
 
 def test_retry_after_http_date():

@@ -149,3 +149,30 @@ def test_ablations_and_the_reprompt_loop_end_to_end(ray_local, tmp_path, mode, m
             alts = [p for p in srv.prompts() if "could be found under these names" in p]
             assert (alts == []) == (mode == "no_reprompt")
             assert len(srv.prompts()) == len(set(srv.prompts()))
+
+
+def test_oval_cache_table_replays_an_llm_run_offline(ray_local, tmp_path):
+    from typer.testing import CliRunner
+
+    from tools.cli import app
+
+    tasks = {"cup": ["contain"], "knife": ["cut"], "mug": ["grasp", "contain"]}
+    manifest = write_corpus(tmp_path / "data", 6, sorted(tasks), tasks)
+    with LLMServer(PaperBrain(ABLATION_TABLE)) as srv:
+        label(manifest, tmp_path / "llm", config({"base_url": srv.base_url}, FINDS, workers=1))
+    table = tmp_path / "grounding.toml"
+    res = CliRunner().invoke(app, ["cache", "table", "-o", str(table), "-s", str(tmp_path / "llm")])
+    assert res.exit_code == 0, res.output
+    cfg = config({}, FINDS, workers=1)
+    cfg.grounding.backend, cfg.grounding.options = f"table:{table}", {}
+    label(manifest, tmp_path / "replay", cfg)
+
+    def outcome(out):
+        recs = read_records(out).to_pylist()
+        return sorted((r["item_id"], r["task"], r["object_label"], r["part"], r["parts_tried"], r["status"])
+                      for r in recs)
+
+    llm, replay = outcome(tmp_path / "llm"), outcome(tmp_path / "replay")
+    assert llm == replay
+    assert {r[-1] for r in llm} == {"ok", "no_object"}  # mug cannot contain in this table
+    assert "prompt store" in read_records(tmp_path / "replay")["grounding_source"][0].as_py()

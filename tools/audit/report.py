@@ -151,35 +151,7 @@ def build_report(
     finally:
         if lookup is not None:
             lookup.close()
-    n_match = len(select(table, None, statuses, tasks))
-    filters = ", ".join(
-        part
-        for part in (
-            f"status in {{{', '.join(statuses)}}}" if statuses else "",
-            f"task in {{{', '.join(tasks)}}}" if tasks else "",
-        )
-        if part
-    )
-    header = [
-        f"Run <code>{_h(out_dir.resolve())}</code>: {table.num_rows} records, "
-        f"{len(set(table.column('item_id').to_pylist()))} items.",
-        f"Showing {len(cards)} of {n_match} records"
-        + (f" matching {_h(filters)}" if filters else "")
-        + (" (sampled deterministically by a hash of item_id and task)." if len(cards) < n_match else "."),
-        _store_line(spath, lookup),
-        f"Generated {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}"
-        + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
-        + ".",
-    ]
-    keys = Counter(zip(table.column("item_id").to_pylist(), table.column("task").to_pylist(), strict=True))
-    dups = sum(c - 1 for c in keys.values() if c > 1)
-    if dups:
-        header.append(
-            f'<span class="error">Note: {dups} records repeat an (item_id, task) already on disk.</span>'
-        )
-    mismatch = status_mismatch(run_json, dict(Counter(table.column("status").to_pylist())))
-    if mismatch:
-        header.append(f'<span class="error">Note: {_h(mismatch)}; the summary uses the records.</span>')
+    header = _header(table, out_dir, run_json, len(cards), statuses, tasks) + [_store_line(spath, lookup)]
     html = page_html(
         f"oval audit: {out_dir.name}", header, summarize(table), run_tables(run_json), run_json, cards
     )
@@ -190,6 +162,43 @@ def build_report(
     tmp.write_text(html, encoding="utf-8")
     os.replace(tmp, index)
     return index
+
+
+def _header(
+    table: pa.Table,
+    out_dir: Path,
+    run_json: dict | None,
+    shown: int,
+    statuses: Sequence[str],
+    tasks: Sequence[str],
+) -> list[str]:
+    """The lines above the summary: what run, what is shown and why, and any inconsistency found."""
+    n_match = len(select(table, None, statuses, tasks))
+    filters = ", ".join(
+        f"{name} in {{{', '.join(values)}}}"
+        for name, values in (("status", statuses), ("task", tasks))
+        if values
+    )
+    lines = [
+        f"Run <code>{_h(out_dir.resolve())}</code>: {table.num_rows} records, "
+        f"{len(set(table.column('item_id').to_pylist()))} items.",
+        f"Showing {shown} of {n_match} records"
+        + (f" matching {_h(filters)}" if filters else "")
+        + (" (sampled deterministically by a hash of item_id and task)." if shown < n_match else "."),
+        f"Generated {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}"
+        + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
+        + ".",
+    ]
+    keys = Counter(zip(table.column("item_id").to_pylist(), table.column("task").to_pylist(), strict=True))
+    dups = sum(c - 1 for c in keys.values() if c > 1)
+    if dups:
+        lines.append(
+            f'<span class="error">Note: {dups} records repeat an (item_id, task) already on disk.</span>'
+        )
+    mismatch = status_mismatch(run_json, dict(Counter(table.column("status").to_pylist())))
+    if mismatch:
+        lines.append(f'<span class="error">Note: {_h(mismatch)}; the summary uses the records.</span>')
+    return lines
 
 
 def _h(value: object) -> str:

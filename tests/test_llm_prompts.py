@@ -45,6 +45,7 @@ def test_task_words():
         ("objects: None\nreason: nothing here cuts", []),
         ("Objects: none of them\nReason: -", []),
         ("Objects: knife, hammer (not given)\nReason: x", ["knife"]),
+        ("<think>Objects: saw? no.\n</think>\nObjects: knife\nReason: x", ["knife"]),
     ],
 )
 def test_parse_objects(text, expected):

@@ -135,6 +135,11 @@ def response_format(kind: Kind) -> dict[str, Any]:
 
 _LABEL = re.compile(r"^[\s>#*_\-]*(objects?|parts?|part names?|reason(?:ing)?)[\s*_]*:[\s*_]*(.*)$", re.I)
 _FENCE = re.compile(r"^\s*```(?:json)?\s*|\s*```\s*$", re.I)
+_THINK = re.compile(r"<think>.*?(?:</think>|$)", re.S | re.I)  # reasoning models (e.g. via Ollama)
+
+
+def _answer_text(text: str) -> str:
+    return _THINK.sub("", text or "").strip()
 
 
 def _fields(text: str) -> dict[str, str]:
@@ -255,6 +260,7 @@ def _reason(data: dict[str, Any]) -> str:
 def parse_objects(text: str, objects: list[str]) -> Answer:
     """Which of `objects` the answer says can do the task. Names outside `objects` are ignored; an answer
     that names things but none of the given objects is a ParseError."""
+    text = _answer_text(text)
     data = _json_answer(text)
     if data is not None:
         if "objects" not in data:
@@ -282,6 +288,7 @@ def parse_objects(text: str, objects: list[str]) -> Answer:
 def parse_parts(text: str, object_name: str, kind: Kind = "part", exclude: list[str] | None = None) -> Answer:
     """Part names from a part or alternatives answer, best first, without the object's name and without
     `exclude` (the names already tried). An empty list means the LLM has no (more) names."""
+    text = _answer_text(text)
     data = _json_answer(text)
     if data is not None:
         key = "parts" if "parts" in data else "part"

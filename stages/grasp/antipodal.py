@@ -77,7 +77,7 @@ class AntipodalPlanner:
             raise NoGrasp(
                 f"no grasp survived the collision and force-closure checks ({why}: {count} of {len(a_pts)})"
             )
-        centres = 0.5 * (closed.p1 + closed.p2)
+        centres = closed.centre
         fc = friction_score(closed.min_mu)
         scores = combine(
             fc, centrality(centres, view.centroid, view.radius), closed.support, opts.score_weights
@@ -90,6 +90,7 @@ class AntipodalPlanner:
         offset = np.array([view.x0, view.y0], dtype=np.float64)
         rows = grasp_rows(
             closed.axis[keep],
+            closed.centre[keep] + offset,
             closed.p1[keep] + offset,
             closed.p2[keep] + offset,
             closed.z1[keep],

@@ -36,6 +36,7 @@ class Closed:
     min_mu: np.ndarray  # (M,) smallest friction coefficient at which the pair is force-closure
     support: np.ndarray  # (M,) pad contact fraction x valid-depth fraction, in [0, 1]
     axis: np.ndarray  # (M, 2) unit jaw axis (pixels), from jaw 1 to jaw 2
+    centre: np.ndarray  # (M, 2) the gripper's centre (pixels): midway between where the jaws stop
     index: np.ndarray  # (M,) positions of these candidates in the input
     rejected: Counter  # why the other candidates were dropped
 
@@ -78,7 +79,8 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     f_pp = 1.0 / np.sqrt((av / fx) ** 2 + (au / fy) ** 2)  # ... and along the pad
     off = PAD_ROWS[None, :] * (opts.finger_height * f_pp / z_c).astype(np.float32)[:, None]  # (M, K)
     outer = 0.5 * opts.gripper_width + opts.finger_width  # the fingers' outer faces (m from the centre)
-    smax = int(np.ceil(outer * f_ax.max() / view.z_near))
+    shift_max = 0.25 * opts.gripper_width * f_ax / z_c  # how far the gripper may move to centre (px)
+    smax = int(np.ceil(outer * f_ax.max() / view.z_near + shift_max.max()))
     s = np.arange(-smax, smax + 1, dtype=np.float32)
 
     # (M, K, S) sample pixels; +0.5 then truncation rounds (positions are >= 0 in the padded crop).
@@ -90,26 +92,38 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     flat += qu
     np.clip(flat, 0, h * w - 1, out=flat)  # a no-op: the crop's margin covers the fingers' reach
     zq = view.z.ravel()[flat]
+    z_top = np.where(np.abs(s) <= 0.5 * length[:, None], zq[:, MID, :], np.inf).min(axis=1).astype(np.float64)
+    f_ax32 = f_ax.astype(np.float32)[:, None, None]
 
-    # Each sample's surface point, metres from the grasp centre along the axis: the fingers (vertical
-    # prisms along the approach) hold [gripper_width / 2, + finger_width] at every depth, so whether a
-    # pixel is under a finger or between the jaws depends on its own depth.
-    abs_s = np.abs(s)
-    lateral = zq * abs_s
-    lateral /= f_ax.astype(np.float32)[:, None, None]
-    inner = np.float32(0.5 * opts.gripper_width)
-    finger = (lateral >= inner) & (lateral <= np.float32(outer))
-    z_floor = np.where(finger, zq, np.inf).min(axis=(1, 2))
-    z_top = np.where(abs_s <= 0.5 * length[:, None], zq[:, MID, :], np.inf).min(axis=1).astype(np.float64)
-    tip = np.minimum(z_top + opts.depth_offset, z_floor - opts.clearance)
+    def close(centre: np.ndarray):
+        """Fingertip depth and jaw stops for grippers centred `centre` px along the axis from c0.
 
-    occ = zq < tip.astype(np.float32)[:, None, None]
-    occ &= lateral < inner  # occupancy between the open jaws, (M, K, S)
-    row_hit = occ.any(axis=2)  # (M, K)
-    first = np.argmax(occ, axis=2)  # first occupied step per pad row, from jaw 1
-    last = (len(s) - 1) - np.argmax(occ[:, :, ::-1], axis=2)
-    s_first = np.where(row_hit, s[first], np.inf)
-    s_last = np.where(row_hit, s[last], -np.inf)
+        Each sample's surface point lies |s - centre| * depth / f metres from the gripper's centre:
+        the fingers (prisms along the approach) hold [gripper_width / 2, + finger_width] at every
+        depth, so whether a pixel is under a finger or between the jaws depends on its own depth."""
+        lateral = np.abs(s - centre.astype(np.float32)[:, None])[:, None, :] * zq
+        lateral /= f_ax32
+        finger = (lateral >= np.float32(0.5 * opts.gripper_width)) & (lateral <= np.float32(outer))
+        z_floor = np.where(finger, zq, np.inf).min(axis=(1, 2))
+        tip = np.minimum(z_top + opts.depth_offset, z_floor - opts.clearance)
+        occ = zq < tip.astype(np.float32)[:, None, None]
+        occ &= lateral < np.float32(0.5 * opts.gripper_width)  # between the open jaws, (M, K, S)
+        row_hit = occ.any(axis=2)  # (M, K)
+        first = np.argmax(occ, axis=2)  # first occupied step per pad row, from jaw 1
+        last = (len(s) - 1) - np.argmax(occ[:, :, ::-1], axis=2)
+        s_first = np.where(row_hit, s[first], np.inf)
+        s_last = np.where(row_hit, s[last], -np.inf)
+        return tip, occ, row_hit, first, last, s_first, s_last
+
+    # Close around the guess, then centre the gripper between where the jaws stopped and check again:
+    # the reported grasp is the centred gripper, so its fingers are the ones checked for collisions.
+    *_, s_first, s_last = close(np.zeros(n))
+    lo, hi = s_first.min(axis=1), s_last.max(axis=1)
+    hit = np.isfinite(lo)
+    shift = np.where(hit, 0.5 * (np.where(hit, lo, 0) + np.where(hit, hi, 0)), 0.0)
+    centred = np.abs(shift) <= shift_max
+    shift = np.where(centred, shift, 0.0)
+    tip, occ, row_hit, first, last, s_first, s_last = close(shift)
     s1, s2 = s_first.min(axis=1), s_last.max(axis=1)  # where the jaws stop
     touch1 = row_hit & (s_first <= s1[:, None] + 1)
     touch2 = row_hit & (s_last >= s2[:, None] - 1)
@@ -143,8 +157,9 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     c = np.minimum(c1, c2)
     mu = np.where(c > 1e-9, np.sqrt(np.maximum(1.0 - c * c, 0.0)) / np.maximum(c, 1e-9), np.inf)
 
-    pu_mid = (0.5 * (p1u + p2u) + 0.5).astype(np.intp)
-    pv_mid = (0.5 * (p1v + p2v) + 0.5).astype(np.intp)
+    gu_c, gv_c = cu + shift * au, cv_ + shift * av  # the grasp centre: the centred gripper's
+    pu_mid = (gu_c + 0.5).astype(np.intp)
+    pv_mid = (gv_c + 0.5).astype(np.intp)
     near = view.near_mask.ravel()
     on_part = near[f1] & near[f2] & view.mask[np.clip(pv_mid, 0, h - 1), np.clip(pu_mid, 0, w - 1)]
 
@@ -154,13 +169,14 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     support = (touch1.mean(axis=1) + touch2.mean(axis=1)) * 0.5 * valid.sum(1) / np.maximum(between.sum(1), 1)
 
     checks = (
+        ("the jaws stop off-centre beyond a quarter of the opening", centred),
         ("no room for the fingers above the surface under them", (tip - z_top) >= opts.min_depth_offset),
         ("the jaws close on nothing", row_hit.any(axis=1)),
         ("a contact or the centre falls outside the part mask", on_part),
         ("the part is wider than the gripper opening", width <= opts.gripper_width * (1 + 1e-6)),
         (f"not force-closure at friction_coef {opts.friction_coef}", mu <= opts.friction_coef),
     )
-    keep = checks[0][1] & checks[1][1] & checks[2][1] & checks[3][1] & checks[4][1]
+    keep = checks[0][1] & checks[1][1] & checks[2][1] & checks[3][1] & checks[4][1] & checks[5][1]
     rejected: Counter = Counter()
     if not keep.any():  # the reason is only needed when nothing survives
         alive = np.ones(n, dtype=bool)
@@ -178,6 +194,7 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
         mu[idx],
         support[idx],
         np.stack([au[idx], av[idx]], axis=1),
+        np.stack([gu_c[idx], gv_c[idx]], axis=1),
         idx,
         rejected,
     )

@@ -45,6 +45,7 @@ def top_down_pick(points: np.ndarray, closing: np.ndarray, world_from_camera: np
 
 def grasp_rows(
     axis: np.ndarray,
+    centre: np.ndarray,
     p1: np.ndarray,
     p2: np.ndarray,
     z1: np.ndarray,
@@ -58,7 +59,8 @@ def grasp_rows(
     world_from_camera: np.ndarray,
 ) -> list[dict[str, Any]]:
     """GRASP_STRUCT rows. Pixel inputs are full-image (u, v); `axis` is the unit jaw axis (pixels) from
-    contact 1 to contact 2. Axes are folded so that the image angle lies in [-pi/2, pi/2)."""
+    contact 1 to contact 2, `centre` the gripper's centre. Axes are folded so that the image angle lies
+    in [-pi/2, pi/2)."""
     fx, fy, cx, cy = intrinsics
     angle = np.arctan2(axis[:, 1], axis[:, 0])
     swap = (angle >= np.pi / 2) | (angle < -np.pi / 2)
@@ -66,7 +68,6 @@ def grasp_rows(
     angle = np.arctan2(axis[:, 1], axis[:, 0])
     p1, p2 = np.where(swap[:, None], p2, p1), np.where(swap[:, None], p1, p2)
     z1, z2 = np.where(swap, z2, z1), np.where(swap, z1, z2)
-    centre = 0.5 * (p1 + p2)
     rot = rotations(axis, fx, fy)
     trans = backproject_px(centre, z_top, fx, fy, cx, cy)
     x1 = backproject_px(p1, z1, fx, fy, cx, cy)

@@ -84,3 +84,13 @@ def test_cli_export_coco(tmp_path: Path) -> None:
         app, ["export", "coco", str(tmp_path / "missing"), "-o", str(tmp_path / "c.json")]
     )
     assert res.exit_code == 2 and "run directory not found" in res.output
+
+
+def test_coco_file_names_relative_to_an_image_root(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    data = export_coco(out, tmp_path / "c.json", image_root=tmp_path)
+    names = {img["file_name"] for img in data["images"]}
+    assert names and all(n.startswith("images/mug_") and n.endswith("_rgb.png") for n in names)
+    assert all((tmp_path / n).is_file() for n in names)
+    with pytest.raises(ValueError, match="is not under --image-root"):
+        export_coco(out, tmp_path / "c.json", image_root=tmp_path / "images" / "elsewhere")

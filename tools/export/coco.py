@@ -86,10 +86,22 @@ def _xywh(box: list[float] | None) -> list[float] | None:
     return [x0, y0, x1 - x0, y1 - y0]
 
 
+def _file_name(rgb_path: str, image_root: Path | None, where: str) -> str:
+    if image_root is None:
+        return rgb_path
+    rel = os.path.relpath(Path(rgb_path).resolve(), Path(image_root).resolve())
+    if rel.startswith(".."):
+        raise ValueError(f"{where}: image {rgb_path} is not under --image-root {image_root}")
+    return Path(rel).as_posix()
+
+
 def coco_dataset(
-    table: pa.Table, categories: CategoryMode | str = CategoryMode.TASK, progress: bool = False
+    table: pa.Table,
+    categories: CategoryMode | str = CategoryMode.TASK,
+    progress: bool = False,
+    image_root: Path | None = None,
 ) -> dict:
-    """The COCO dict of a records table."""
+    """The COCO dict of a records table; file names relative to `image_root` when given."""
     mode = CategoryMode(categories)
     rows = _rows(table)
     with_mask = [r for r in rows if r["mask"] is not None]
@@ -120,7 +132,7 @@ def coco_dataset(
         if img is None:
             img = images[r["item_id"]] = {
                 "id": len(images) + 1,
-                "file_name": r["rgb_path"],
+                "file_name": _file_name(r["rgb_path"], image_root, where),
                 "width": w,
                 "height": h,
                 "item_id": r["item_id"],
@@ -165,10 +177,14 @@ def coco_dataset(
 
 
 def export_coco(
-    out_dir: Path, out_path: Path, categories: CategoryMode | str = "task", progress: bool = False
+    out_dir: Path,
+    out_path: Path,
+    categories: CategoryMode | str = "task",
+    progress: bool = False,
+    image_root: Path | None = None,
 ) -> dict:
     """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict."""
-    data = coco_dataset(load_records(Path(out_dir), COLUMNS), categories, progress)
+    data = coco_dataset(load_records(Path(out_dir), COLUMNS), categories, progress, image_root)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + ".tmp")
@@ -186,6 +202,14 @@ def coco(
         CategoryMode,
         typer.Option("--categories", "-c", help="Category per instance: the task or the part name."),
     ] = CategoryMode.TASK,
+    image_root: Annotated[
+        Path | None,
+        typer.Option(
+            "--image-root",
+            help="Write file_name relative to this folder (e.g. the dataset root).",
+            show_default=False,
+        ),
+    ] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ) -> None:
     """Export a run's part masks as COCO instances (RLE masks, boxes).
@@ -200,9 +224,11 @@ def coco(
         oval export coco runs/umd -o runs/umd/coco.json
 
         oval export coco runs/umd -o parts.json --categories part
+
+        oval export coco runs/umd -o coco.json --image-root /data/umd
     """
     try:
-        data = export_coco(out, output, categories, progress)
+        data = export_coco(out, output, categories, progress, image_root)
     except (RunError, ValueError) as exc:
         typer.echo(f"oval export coco: {exc}", err=True)
         raise typer.Exit(2) from exc

@@ -176,3 +176,37 @@ def test_oval_cache_table_replays_an_llm_run_offline(ray_local, tmp_path):
     assert llm == replay
     assert {r[-1] for r in llm} == {"ok", "no_object"}  # mug cannot contain in this table
     assert "prompt store" in read_records(tmp_path / "replay")["grounding_source"][0].as_py()
+
+
+def test_oval_label_cli_with_an_openai_compatible_server(server, tmp_path):
+    """The user's path: `oval label --grounding openai:MODEL` with OPENAI_BASE_URL / OPENAI_API_KEY set,
+    in a fresh process (its own local Ray), then `oval cache stats` on the run's store."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from tests.helpers.umd_data import run_oval
+    from tools.cli import app
+
+    manifest = write_corpus(tmp_path / "data", 12, ["knife", "mug", "spoon"], {"knife": ["cut", "grasp"],
+                            "mug": ["grasp", "contain"], "spoon": ["scoop"]})
+    out = tmp_path / "out"
+    server.requests.clear()
+    env = {"OPENAI_BASE_URL": server.base_url, "OPENAI_API_KEY": SECRET}
+    res = run_oval(["label", str(manifest), "-o", str(out), "--detector", "gt", "--segmenter", "gt",
+                    "--grounding", "openai:test-model", "--grasp", "none", "--workers", "1", "--no-progress"], env)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert SECRET not in res.stdout + res.stderr and server.base_url not in res.stdout + res.stderr
+    sent = len(server.requests)
+    assert sent == len(set(server.prompts())) > 0
+    run_json = json.loads((out / "run.json").read_text())
+    assert run_json["grounding_usage"]["requests"] == sent
+    records = read_records(out)
+    assert set(records["status"].to_pylist()) == {"ok"}
+    assert set(records["grounding_source"].to_pylist()) == {"openai:test-model"}
+    res = CliRunner().invoke(app, ["cache", "stats", "-s", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["entries"] == sent
+    for p in out.rglob("*"):
+        if p.is_file():
+            assert SECRET.encode() not in p.read_bytes(), p

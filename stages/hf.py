@@ -201,12 +201,16 @@ def quiet_transformers() -> None:
     logging.disable_progress_bar()
 
 
+def check_image(image: np.ndarray) -> np.ndarray:
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected an HxWx3 uint8 RGB image, got {image.dtype} {image.shape}")
+    return image
+
+
 def to_pil(image: np.ndarray):
     from PIL import Image
 
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"expected an HxWx3 uint8 RGB image, got {image.dtype} {image.shape}")
-    return Image.fromarray(image)
+    return Image.fromarray(check_image(image))
 
 
 def name_text(name: str) -> str:

@@ -57,7 +57,7 @@ def test_owlv2_on_a_non_square_image_matches_transformers_post_processing(models
     from transformers import Owlv2ForObjectDetection, Owlv2Processor
 
     spec = f"owlv2:{models['owlv2']}"
-    det = DETECTORS.create(spec, threshold=0.0, nms_iou=1.0, max_detections=10_000)
+    det = DETECTORS.create(spec, threshold=0.0, nms_iou=1.0, max_detections=10_000, fast_preprocess=False)
     h, w = 90, 40
     img = _image(h, w)
     ours = det.detect([DetectRequest(img, ["mug", "knife"], {})])[0]
@@ -78,6 +78,24 @@ def test_owlv2_on_a_non_square_image_matches_transformers_post_processing(models
     np.testing.assert_allclose(ours.boxes[order_ours], ref_d.boxes[order_ref], atol=1e-3)
     np.testing.assert_allclose(ours.scores[order_ours], ref_d.scores[order_ref], atol=1e-5)
     assert [ours.labels[i] for i in order_ours] == [ref_d.labels[i] for i in order_ref]
+
+
+@pytest.mark.parametrize("shape", [(120, 160), (90, 40), (64, 64)])
+def test_owlv2_fast_preprocessing_matches_the_transformers_processor(shape):
+    import cv2
+    from transformers import Owlv2ImageProcessorPil
+
+    from stages.detect.owlv2 import owlv2_pixels
+
+    img = cv2.GaussianBlur(_image(*shape), (5, 5), 1.5)  # photo-like, not pure noise
+    for side in (96, 200):  # shrink (anti-aliased) and enlarge
+        proc = Owlv2ImageProcessorPil(size={"height": side, "width": side})
+        ref = proc(images=[img], return_tensors="np")["pixel_values"][0]
+        ours = owlv2_pixels(img, side, proc.image_mean, proc.image_std)
+        assert ours.shape == ref.shape == (3, side, side) and ours.dtype == np.float32
+        diff = np.abs(ours - ref)
+        assert diff[:, 2:-2, 2:-2].max() < 0.05  # interior (scipy mirrors at the border, OpenCV reflects)
+        assert diff.max() < 0.15 and diff.mean() < 2e-3  # border: < 0.04 in [0, 1] intensity
 
 
 def test_owlv2_batches_mixed_name_lists_and_records_its_checkpoint(models):

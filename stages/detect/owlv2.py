@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 
 from stages.detect.base import DETECTORS, Detections, DetectRequest
 from stages.errors import SpecError
-from stages.hf import HFBackend, check_range, chunks, name_text, to_pil
+from stages.hf import HFBackend, check_image, check_range, chunks, name_text, to_pil
 
 DEFAULT_CHECKPOINT = "google/owlv2-base-patch16-ensemble"
 
@@ -42,6 +43,32 @@ def owlv2_boxes(
     return dets.select(np.flatnonzero(area > 0))  # a box wholly in the padding clips to nothing
 
 
+def owlv2_pixels(image: np.ndarray, side: int, mean: list[float], std: list[float]) -> np.ndarray:
+    """OWLv2's image preprocessing with OpenCV: (3, side, side) float32.
+
+    The same steps as transformers' Owlv2ImageProcessorPil (rescale to [0, 1], pad bottom/right with 0
+    to a square, Gaussian anti-aliasing with sigma = (factor - 1) / 2 when shrinking, bilinear resize
+    with half-pixel centres, clip to the input's range, normalise) but ~10x faster than its scipy path
+    (which takes ~0.3-0.7 s per 640x480 image at 960 px). Within 0.05 (normalised units) inside the
+    image, 0.15 on the outermost rows and columns, where scipy mirrors and OpenCV replicates.
+    """
+    f = image.astype(np.float32) * np.float32(1 / 255)
+    h, w = f.shape[:2]
+    s = max(h, w)
+    sq = cv2.copyMakeBorder(f, 0, s - h, 0, s - w, cv2.BORDER_CONSTANT, value=(0.0, 0.0, 0.0))
+    factor = s / side
+    if factor > 1:
+        sigma = (factor - 1) / 2
+        r = int(4.0 * sigma + 0.5)  # scipy's truncate = 4
+        sq = cv2.GaussianBlur(sq, (2 * r + 1, 2 * r + 1), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT_101)
+    out = cv2.resize(sq, (side, side), interpolation=cv2.INTER_LINEAR)
+    lo = 0.0 if s != h or s != w else float(f.min())
+    np.clip(out, lo, float(f.max()), out=out)
+    out -= np.asarray(mean, np.float32)
+    out /= np.asarray(std, np.float32)
+    return np.ascontiguousarray(out.transpose(2, 0, 1))
+
+
 class Owlv2Detector(HFBackend):
     kind = "detector"
     backend = "owlv2"
@@ -51,6 +78,7 @@ class Owlv2Detector(HFBackend):
         "nms_iou": 0.5,
         "text_template": "a photo of a {}",
         "max_detections": 100,
+        "fast_preprocess": True,  # OpenCV port of the processor's resize (see owlv2_pixels); False = transformers'
     }
 
     def check(self) -> None:
@@ -69,7 +97,24 @@ class Owlv2Detector(HFBackend):
 
         self.processor = load_pretrained("detector", Owlv2Processor, self.ckpt, self.opts)
         self.model = load_model("detector", Owlv2ForObjectDetection, self.ckpt, self.opts, device, dtype)
+        ip = self.processor.image_processor
+        size = getattr(ip, "size", None) or {}
+        square = isinstance(size, dict) and size.get("height") and size.get("height") == size.get("width")
+        standard = all(getattr(ip, k, None) for k in ("do_rescale", "do_pad", "do_resize", "do_normalize"))
+        standard = standard and abs(float(getattr(ip, "rescale_factor", 0)) - 1 / 255) < 1e-9
+        # Anything unusual in the checkpoint's processor config: use transformers' own path.
+        self._side = int(size["height"]) if (self.opts["fast_preprocess"] and square and standard) else None
         return self.model
+
+    def pixel_values(self, requests: list[DetectRequest]) -> Any:
+        import torch
+
+        if self._side is None:
+            return self.processor.image_processor(images=[to_pil(r.image) for r in requests],
+                                                  return_tensors="pt")["pixel_values"]
+        ip = self.processor.image_processor
+        return torch.from_numpy(np.stack([owlv2_pixels(check_image(r.image), self._side, ip.image_mean, ip.image_std)
+                                          for r in requests]))
 
     def texts(self, names: list[str]) -> list[str]:
         return [self.opts["text_template"].format(name_text(n)) for n in names]
@@ -87,12 +132,9 @@ class Owlv2Detector(HFBackend):
         import torch
 
         with self.timed("pre"):
-            inputs = self.processor(
-                text=[self.texts(r.names) for r in requests],
-                images=[to_pil(r.image) for r in requests],
-                return_tensors="pt",
-                truncation=True,
-            )
+            inputs = dict(self.processor(text=[self.texts(r.names) for r in requests], return_tensors="pt",
+                                         truncation=True))
+            inputs["pixel_values"] = self.pixel_values(requests)
             inputs = {k: v.to(self.device) for k, v in inputs.items()}
             inputs["pixel_values"] = inputs["pixel_values"].to(getattr(torch, self.dtype))
         with self.timed("forward"), torch.inference_mode():
@@ -109,7 +151,8 @@ class Owlv2Detector(HFBackend):
         return results
 
     def extra_info(self) -> dict[str, Any]:
-        return {k: self.opts[k] for k in ("threshold", "nms_iou", "text_template", "max_detections")}
+        keys = ("threshold", "nms_iou", "text_template", "max_detections", "fast_preprocess")
+        return {k: self.opts[k] for k in keys}
 
 
 @DETECTORS.register("owlv2")

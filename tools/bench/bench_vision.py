@@ -1,0 +1,158 @@
+"""Vision backends on 640x480 images with the tiny random models of tests/helpers/tiny_models.py.
+
+Per backend, in one process, side by side:
+  - milliseconds per image in each phase: `pre` (processor: resize/pad/normalise, tokenise, to device),
+    `forward` (the model), `post` (boxes to pixels + NMS, or masks to the image + clip), and for sam
+    `part_box` (the part detector's whole call); from the backends' own timers, batch size 4;
+  - throughput (images/s, one request per image) versus batch size, best of --repeat, and its ratio to
+    batch size 1;
+  - sam only: a re-prompt round on images already embedded (the embedding cache) vs the same round with
+    the cache cleared first.
+The models are tiny (32-128 px inputs, 2 layers), so `forward` is far below a real checkpoint's and the
+pre/post costs, which scale with the 640x480 input, dominate: read the numbers as the pipeline's overhead
+around a model, not as model speed.
+
+    .venv/bin/python tools/bench/bench_vision.py --images 16 --batch-sizes 1,2,4,8 --repeat 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from stages.detect.base import DETECTORS, DetectRequest  # noqa: E402
+from stages.segment.base import SEGMENTERS, PartRequest  # noqa: E402
+from tests.helpers import tiny_models  # noqa: E402
+
+NAMES = ["mug", "knife", "spoon"]
+BOX = (160.0, 120.0, 480.0, 360.0)
+
+
+def images(n: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def det_requests(imgs):
+    return [DetectRequest(im, NAMES, {"rgb_path": f"/bench/{i}.jpg"}) for i, im in enumerate(imgs)]
+
+
+def seg_requests(imgs, part="handle"):
+    return [PartRequest(im, "mug", part, BOX, "grasp", {"rgb_path": f"/bench/{i}.jpg"}) for i, im in enumerate(imgs)]
+
+
+def build(kind: str, spec: str, batch: int, device: str, **opts):
+    reg = DETECTORS if kind == "detector" else SEGMENTERS
+    backend = reg.create(spec, batch_size=batch, device=device, **opts)
+    backend.setup()
+    return backend
+
+
+def call(kind: str, backend, imgs):
+    if kind == "detector":
+        return backend.detect(det_requests(imgs))
+    if hasattr(backend, "_cache"):
+        backend._cache.clear()  # sam: every timed call embeds its images afresh
+    return backend.segment(seg_requests(imgs))
+
+
+def phases(kind, spec, imgs, device, **opts) -> dict[str, float]:
+    backend = build(kind, spec, 4, device, **opts)
+    call(kind, backend, imgs[:2])  # warm-up
+    backend.timings.clear()
+    call(kind, backend, imgs)
+    return {k: v / len(imgs) for k, v in backend.timings.items()}
+
+
+def throughput(kind, spec, imgs, device, batches, repeat, **opts) -> dict[int, float]:
+    out = {}
+    for b in batches:
+        backend = build(kind, spec, b, device, **opts)
+        call(kind, backend, imgs[:b])
+        best = float("inf")
+        for _ in range(repeat):
+            start = time.perf_counter()
+            call(kind, backend, imgs)
+            best = min(best, time.perf_counter() - start)
+        out[b] = len(imgs) / best
+    return out
+
+
+def sam_reprompt(spec, imgs, device, repeat, **opts) -> tuple[float, float]:
+    """ms per request of a second-round call with cached embeddings vs with the cache cleared."""
+    seg = build("segmenter", spec, 4, device, **opts)
+    seg.segment(seg_requests(imgs))  # round 0 embeds every image
+    cached, fresh = float("inf"), float("inf")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        seg.segment(seg_requests(imgs, part="body"))
+        cached = min(cached, time.perf_counter() - start)
+        seg._cache.clear()
+        start = time.perf_counter()
+        seg.segment(seg_requests(imgs, part="rim"))
+        fresh = min(fresh, time.perf_counter() - start)
+    return cached * 1000 / len(imgs), fresh * 1000 / len(imgs)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--images", type=int, default=16)
+    ap.add_argument("--batch-sizes", default="1,2,4,8")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or auto")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    batches = [int(b) for b in args.batch_sizes.split(",")]
+    import torch
+
+    with tempfile.TemporaryDirectory() as tmp:
+        m = {
+            "owlv2": tiny_models.build_owlv2(tmp),
+            "owlv2-eager": tiny_models.build_owlv2(tmp, logit_bias=50.0, name="owlv2-eager"),
+            "gdino": tiny_models.build_grounding_dino(tmp),
+            "sam": tiny_models.build_sam(tmp),
+            "clipseg": tiny_models.build_clipseg(tmp),
+        }
+        imgs = images(args.images, args.seed)
+        eager = f"owlv2:{m['owlv2-eager']}"
+        backends = [
+            ("detector", "owlv2", f"owlv2:{m['owlv2']}", {"threshold": 0.0}),
+            ("detector", "grounding-dino", f"grounding-dino:{m['gdino']}", {"threshold": 0.0}),
+            ("segmenter", "sam (+ owlv2 part boxes)", f"sam:{m['sam']}", {"run_detector": eager}),
+            ("segmenter", "clipseg", f"clipseg:{m['clipseg']}", {}),
+        ]
+        dev = "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device
+        dev = "cpu" if dev == "auto" else dev
+        gpu = torch.cuda.get_device_name(0) if dev.startswith("cuda") else "not run on GPU"
+        print(f"device {dev} ({gpu}); torch {torch.__version__}, {torch.get_num_threads()} threads; "
+              f"{args.images} images of 640x480, tiny random models, best of {args.repeat}")
+        print()
+        print(f"{'backend':28s} {'pre ms/img':>10s} {'forward':>8s} {'post':>7s} {'part_box':>8s}")
+        for kind, label, spec, opts in backends:
+            ph = phases(kind, spec, imgs, dev, **opts)
+            part = f"{ph['part_box']:8.2f}" if "part_box" in ph else f"{'-':>8s}"
+            print(f"{label:28s} {ph.get('pre', 0):10.2f} {ph.get('forward', 0):8.2f} {ph.get('post', 0):7.2f} {part}")
+        print()
+        head = " ".join(f"{'b=' + str(b):>14s}" for b in batches)
+        print(f"{'images/s (x vs b=1)':28s} {head}")
+        for kind, label, spec, opts in backends:
+            tp = throughput(kind, spec, imgs, dev, batches, args.repeat, **opts)
+            cells = " ".join(f"{tp[b]:7.1f} ({tp[b] / tp[batches[0]]:4.2f}x)" for b in batches)
+            print(f"{label:28s} {cells}")
+        print()
+        cached, fresh = sam_reprompt(f"sam:{m['sam']}", imgs, dev, args.repeat, run_detector=eager)
+        print(f"sam re-prompt round: {cached:.2f} ms/request with cached embeddings, {fresh:.2f} ms with the cache "
+              f"cleared ({fresh / cached:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

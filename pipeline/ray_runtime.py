@@ -37,8 +37,19 @@ def connect(address: str = "", num_cpus: int | None = None) -> float:
     if address:
         ray.init(address=address, **common)
     else:
+        from ray._private import ray_constants
+
+        if ray_constants.ENABLE_RAY_CLUSTER:
+            raise RuntimeError(
+                "ray was imported before RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 was set, so a local Ray would listen "
+                "on every interface: import pipeline (or set the variable) before importing ray"
+            )
         cpus = max(num_cpus or 0, os.cpu_count() or 1)
         ray.init(num_cpus=cpus, **common)
+        ip = ray.util.get_node_ip_address()
+        if not ip.startswith("127."):
+            ray.shutdown()
+            raise RuntimeError(f"local Ray took node address {ip}, not loopback; refusing to run")
     quiet_ray_data()
     return time.perf_counter() - start
 

@@ -65,9 +65,15 @@ def head(tmp_path):
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
-            proc.wait(30)
+            proc.wait(5)
         except subprocess.TimeoutExpired:
+            pass
+        try:
             os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        # Anything of this cluster that left the process group still names its temp dir.
+        subprocess.run(["pkill", "-9", "-f", str(temp_dir)], check=False)
         shutil.rmtree(temp_dir, ignore_errors=True)
 
 

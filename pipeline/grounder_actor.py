@@ -8,8 +8,6 @@ one grounder call, and so at most one LLM request per distinct prompt in the run
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 from typing import Any
 
@@ -27,8 +25,9 @@ def actor_name(run_name: str) -> str:
     return f"oval-grounder-{run_name}"
 
 
-def _question_key(method: str, args: tuple) -> tuple[str, str]:
-    return method, json.dumps(args, separators=(",", ":"))
+def _question_key(method: str, args: tuple) -> tuple:
+    """Hashable: lists (objects, names tried) become tuples; order is kept (it can matter to a grounder)."""
+    return (method, *(tuple(a) if isinstance(a, list) else a for a in args))
 
 
 def _driver_env(options: dict[str, Any]) -> dict[str, str]:
@@ -97,8 +96,10 @@ def stop_grounder_actor(handle: Any) -> dict[str, int]:
 
 
 def _copy(choice: ObjectChoice | PartChoice) -> ObjectChoice | PartChoice:
-    return dataclasses.replace(choice, **{f.name: list(getattr(choice, f.name))
-                                          for f in dataclasses.fields(choice) if f.name != "reason"})
+    """A copy the caller may change without changing the memo."""
+    if isinstance(choice, ObjectChoice):
+        return ObjectChoice(list(choice.objects), choice.reason, list(choice.prompt_keys))
+    return PartChoice(list(choice.parts), choice.reason, list(choice.prompt_keys))
 
 
 class RemoteGrounder:
@@ -110,7 +111,7 @@ class RemoteGrounder:
         self.spec: str = d["spec"]
         self.source: str = d["source"]
         self._info: dict[str, Any] = d["info"]
-        self._memo: dict[tuple[str, str], Any] = {}
+        self._memo: dict[tuple, Any] = {}
         self.memo_hits = 0
 
     def __getstate__(self) -> dict[str, Any]:

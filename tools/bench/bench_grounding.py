@@ -84,9 +84,8 @@ def per_item_direct(server: LLMServer, known, rows) -> int:
     return len(server.requests) - before
 
 
-def hit_cost_us(server: LLMServer, store: Path, rows: list[dict]) -> tuple[float, float, float]:
-    """Microseconds per record for the grounding questions on a warm store: fresh grounder (store reads,
-    then its memo), warm grounder (memo only), and one raw store read."""
+def record_questions(rows: list[dict]) -> list[tuple]:
+    """The grounder questions each record asked (object, part, first alternatives round)."""
     questions = []
     for r in rows:
         questions.append(("o", r["task"], [d["label"] for d in r["detections"]]))
@@ -94,23 +93,30 @@ def hit_cost_us(server: LLMServer, store: Path, rows: list[dict]) -> tuple[float
             questions.append(("p", r["task"], r["object_label"]))
             if len(r["parts_tried"]) > 1:
                 questions.append(("a", r["task"], r["object_label"], r["parts_tried"][:1]))
+    return questions
 
-    def ask(g):
-        for q in questions:
-            if q[0] == "o":
-                g.choose_objects(q[1], q[2])
-            elif q[0] == "p":
-                g.choose_part(q[1], q[2])
-            else:
-                g.alternatives(q[1], q[2], q[3])
 
+def ask(g, questions: list[tuple]) -> None:
+    for q in questions:
+        if q[0] == "o":
+            g.choose_objects(q[1], q[2])
+        elif q[0] == "p":
+            g.choose_part(q[1], q[2])
+        else:
+            g.alternatives(q[1], q[2], q[3])
+
+
+def hit_cost_us(server: LLMServer, store: Path, rows: list[dict]) -> tuple[float, float, float]:
+    """Microseconds per record for the grounding questions on a warm store: fresh grounder (store reads,
+    then its memo), warm grounder (memo only), and one raw store read."""
+    questions = record_questions(rows)
     g = openai(server, store)
     g.setup()
     t = time.perf_counter()
-    ask(g)
+    ask(g, questions)
     fresh = (time.perf_counter() - t) / len(rows) * 1e6
     t = time.perf_counter()
-    ask(g)
+    ask(g, questions)
     warm = (time.perf_counter() - t) / len(rows) * 1e6
     assert g.usage()["requests"] == 0, "the store should have answered every question"
     s = PromptStore(store)
@@ -123,11 +129,42 @@ def hit_cost_us(server: LLMServer, store: Path, rows: list[dict]) -> tuple[float
     return fresh, warm, raw
 
 
+def ray_cost_us(server: LLMServer, store: Path, rows: list[dict]) -> tuple[float, float, float]:
+    """Under Ray: per record through a fresh RemoteGrounder (each distinct question once to the run's
+    grounder actor, then the worker's memo), with its memo warm, and one actor round trip."""
+    from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
+    from pipeline.ray_runtime import connect
+
+    connect(num_cpus=2)
+    handle = start_grounder_actor("bench", "openai:bench-model", {"base_url": server.base_url, "store": str(store)})
+    try:
+        questions = record_questions(rows)
+        g = RemoteGrounder(handle)
+        t = time.perf_counter()
+        ask(g, questions)
+        fresh = (time.perf_counter() - t) / len(rows) * 1e6
+        t = time.perf_counter()
+        ask(g, questions)
+        warm = (time.perf_counter() - t) / len(rows) * 1e6
+        part = next(q for q in questions if q[0] == "p")
+        n = 200
+        t = time.perf_counter()
+        for _ in range(n):
+            g._memo.clear()  # no worker memo: every call is one actor round trip
+            g.choose_part(part[1], part[2])
+        trip = (time.perf_counter() - t) / n * 1e6
+    finally:
+        usage = stop_grounder_actor(handle)
+    assert usage["requests"] == 0, "the store should have answered every question"
+    return fresh, warm, trip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--items", type=int, nargs="+", default=[1000, 10000])
     ap.add_argument("--direct", type=int, default=1000, help="measure per-item prompting directly up to N items")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ray", action="store_true", help="also time the grounder actor path (starts local Ray)")
     args = ap.parse_args()
     table, known = vocabulary()
     print(f"vocabulary: {len(UMD_CATEGORIES)} objects, {len(table)} (object, task) pairs; "
@@ -158,6 +195,10 @@ def main() -> None:
             fresh, warm, raw = hit_cost_us(server, store, out)
             print(f"items {n:>6}: grounding cost per record on a store hit: {fresh:.1f} us (fresh grounder: "
                   f"store reads + memo), {warm:.2f} us (memo warm); one store read {raw:.1f} us")
+            if args.ray:
+                fresh, warm, trip = ray_cost_us(server, store, out)
+                print(f"items {n:>6}: under Ray (grounder actor + worker proxy): {fresh:.1f} us per record "
+                      f"(fresh proxy), {warm:.2f} us (proxy memo warm); one actor round trip {trip:.0f} us")
 
 
 if __name__ == "__main__":

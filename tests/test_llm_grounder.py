@@ -76,6 +76,14 @@ def test_the_store_answers_a_rerun_with_zero_requests(server, tmp_path):
     assert g.usage()["requests"] == 2 and g.usage()["prompt_tokens"] == 24 and g.usage()["memo_hits"] == 1
 
 
+def test_sampling_params_are_sent_and_max_tokens_0_is_left_out(server, tmp_path):
+    grounder(server, None, temperature=0.5, seed=7, max_tokens=64).choose_part("cut", "knife")
+    grounder(server, None, max_tokens=0).choose_part("cut", "knife")
+    first, second = server.requests
+    assert (first["temperature"], first["seed"], first["max_tokens"]) == (0.5, 7, 64)
+    assert "max_tokens" not in second and "seed" not in second and second["temperature"] == 0.0
+
+
 def test_structured_output_sends_the_schema_and_reads_json(server, tmp_path):
     g = grounder(server, tmp_path / "s", structured_output=True)
     assert g.choose_part("grasp", "mug").parts == ["handle"]

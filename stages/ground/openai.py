@@ -82,8 +82,9 @@ class OpenAIGrounder:
         self.source = self.spec
         self.opts = opts
         self.structured = bool(opts["structured_output"])
-        self.params: dict[str, Any] = {"temperature": float(opts["temperature"]),
-                                       "max_tokens": int(opts["max_tokens"])}
+        self.params: dict[str, Any] = {"temperature": float(opts["temperature"])}
+        if int(opts["max_tokens"]) > 0:  # 0: not sent (for servers that reject the field)
+            self.params["max_tokens"] = int(opts["max_tokens"])
         if opts["seed"] is not None:
             self.params["seed"] = int(opts["seed"])
         store = opts["store"] if opts["store"] is not None else opts["default_store"]

@@ -109,7 +109,7 @@ def _worker(path: str, wid: int, q) -> None:
 
 
 def test_eight_processes_on_one_store_lose_and_corrupt_nothing(tmp_path):
-    ctx = mp.get_context("fork")
+    ctx = mp.get_context("spawn")  # not fork: the test process may hold Ray threads
     q = ctx.Queue()
     procs = [ctx.Process(target=_worker, args=(str(tmp_path), w, q)) for w in range(8)]
     for p in procs:

@@ -16,7 +16,7 @@ _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 def build_agd20k_manifest(root: str | Path, split: str = "seen") -> pa.Table:
-    root = Path(root)
+    root = Path(root).resolve()
     if not root.is_dir():
         raise ManifestError(f"AGD20K root not found: {root}")
     if split not in SPLITS:

@@ -32,7 +32,7 @@ def build_folder_manifest(
     depth_suffix: str | None = None,
     intrinsics: list[float] | None = None,
 ) -> pa.Table:
-    root = Path(folder)
+    root = Path(folder).resolve()
     if not root.is_dir():
         raise ManifestError(f"image folder not found: {root}")
     if not tasks:

@@ -40,7 +40,7 @@ def category_of(tool_dir: str, where: str) -> str:
 
 
 def build_umd_manifest(root: str | Path, split: str = "category", subset: str = "all") -> pa.Table:
-    root = Path(root)
+    root = Path(root).resolve()
     if not root.is_dir():
         raise ManifestError(f"UMD root not found: {root}")
     if split not in SPLITS:

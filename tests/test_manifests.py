@@ -152,3 +152,12 @@ def test_reader_errors_name_the_line(tmp_path):
     pq.write_table(pa.Table.from_pylist([{"item_id": "a", "rgb_path": "x.jpg", "tasks": []}]), notasks)
     with pytest.raises(ManifestError, match=r"row 1 \(a\): no tasks"):
         read_manifest(notasks)
+
+
+def test_a_relative_root_gives_absolute_paths(umd_root, tmp_path, monkeypatch):
+    monkeypatch.chdir(umd_root.parent)
+    table = build_umd_manifest(umd_root.name)
+    out = write_manifest(table, tmp_path / "sub" / "m.parquet")
+    for row in read_manifest(out).to_pylist():
+        assert row["rgb_path"].startswith("/") and (umd_root / row["rel_path"]).is_file()
+        assert (tmp_path / "sub").as_posix() not in row["rgb_path"]

@@ -95,18 +95,19 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     z_top = np.where(np.abs(s) <= 0.5 * length[:, None], zq[:, MID, :], np.inf).min(axis=1).astype(np.float64)
     f_ax32 = f_ax.astype(np.float32)[:, None, None]
 
-    def close(centre: np.ndarray):
+    def close(centre: np.ndarray, rows: slice = slice(None)):
         """Fingertip depth and jaw stops for grippers centred `centre` px along the axis from c0.
 
         Each sample's surface point lies |s - centre| * depth / f metres from the gripper's centre:
         the fingers (prisms along the approach) hold [gripper_width / 2, + finger_width] at every
         depth, so whether a pixel is under a finger or between the jaws depends on its own depth."""
-        lateral = np.abs(s - centre.astype(np.float32)[:, None])[:, None, :] * zq
+        z = zq[:, rows, :]
+        lateral = np.abs(s - centre.astype(np.float32)[:, None])[:, None, :] * z
         lateral /= f_ax32
         finger = (lateral >= np.float32(0.5 * opts.gripper_width)) & (lateral <= np.float32(outer))
-        z_floor = np.where(finger, zq, np.inf).min(axis=(1, 2))
+        z_floor = np.where(finger, z, np.inf).min(axis=(1, 2))
         tip = np.minimum(z_top + opts.depth_offset, z_floor - opts.clearance)
-        occ = zq < tip.astype(np.float32)[:, None, None]
+        occ = z < tip.astype(np.float32)[:, None, None]
         occ &= lateral < np.float32(0.5 * opts.gripper_width)  # between the open jaws, (M, K, S)
         row_hit = occ.any(axis=2)  # (M, K)
         first = np.argmax(occ, axis=2)  # first occupied step per pad row, from jaw 1
@@ -117,7 +118,7 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
 
     # Close around the guess, then centre the gripper between where the jaws stopped and check again:
     # the reported grasp is the centred gripper, so its fingers are the ones checked for collisions.
-    *_, s_first, s_last = close(np.zeros(n))
+    *_, s_first, s_last = close(np.zeros(n), slice(MID, MID + 1))  # the pads' centre rows suffice
     lo, hi = s_first.min(axis=1), s_last.max(axis=1)
     hit = np.isfinite(lo)
     shift = np.where(hit, 0.5 * (np.where(hit, lo, 0) + np.where(hit, hi, 0)), 0.0)

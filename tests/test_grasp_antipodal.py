@@ -366,3 +366,21 @@ def test_grasp_stage_reads_depth_and_mask(tmp_path):
     assert rows[0]["grasps"] and rows[0]["status"] == "pending" and rows[0]["grasp_frame"] == "table_plane"
     assert rows[0]["grasps"][0]["width"] == pytest.approx(0.02, abs=0.003)  # from the mm PNG
     assert rows[1]["status"] == "no_grasp" and "no depth reading" in rows[1]["error"]
+
+
+def test_part_at_the_image_border_and_loose_input_types():
+    # The handle runs out of the image: the crop is padded there, fingers reaching out are rejected.
+    scene = render_scene("box", thickness=0.02, yaw=0.0, head=False, length=1.0)
+    assert scene["mask"][:, 0].any() and scene["mask"][:, -1].any()
+    depth64 = scene["depth"].astype(np.float64)
+    mask01 = scene["mask"].astype(np.uint8)
+    res = planner().plan(GraspRequest(depth64, mask01, scene["intrinsics"], {}))
+    assert res.grasps, res.reason
+    fx = scene["intrinsics"][0]
+    for g in res.grasps:  # closing across the handle (along v); the pads extend along u
+        assert abs(math.sin(g["angle"])) > 0.95
+        pad = 0.5 * FINGER_H * fx / g["translation"][2]
+        assert pad - 1 <= g["center_px"][0] <= W - pad  # the fingers stay inside the image
+    import json
+
+    json.dumps(planner().info())  # backend_info must serialise

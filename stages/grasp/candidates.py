@@ -97,7 +97,12 @@ def make_view(
     # plus a border, not the fingers' margin.
     r = int(np.ceil(3 * opts.depth_sigma)) + 2
     iy0, ix0 = by - big_y0 - r, bx - big_x0 - r
-    inner = (slice(max(iy0, 0), iy0 + bh + 2 * r), slice(max(ix0, 0), ix0 + bw + 2 * r))
+    ry0, rx0 = y0 - big_y0, x0 - big_x0  # the image's own pixels inside the padded crop
+    ry1, rx1 = ry0 + (y1 - y0), rx0 + (x1 - x0)
+    inner = (
+        slice(max(iy0, ry0), min(iy0 + bh + 2 * r, ry1)),
+        slice(max(ix0, rx0), min(ix0 + bw + 2 * r, rx1)),
+    )
     z_in = z[inner]
     zs_in = cv2.GaussianBlur(z_in, (0, 0), opts.depth_sigma) if opts.depth_sigma > 0 else z_in
     zs = z.copy()

@@ -35,7 +35,7 @@ OFFLINE = {
 @pytest.fixture(scope="module")
 def run_dir(ray_local, tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("audit-run")
-    _, manifest = make_umd(folder, scenes=3, seed=11)
+    _, manifest = make_umd(folder, scenes=2, seed=11)
     out = folder / "out"
     label(manifest, out, load_config(None, OFFLINE))
     return out

@@ -1,6 +1,9 @@
 """Vision backends on 640x480 images with the tiny random models of tests/helpers/tiny_models.py.
 
 Per backend, in one process, side by side:
+  - pre-processing at the released checkpoints' input sizes (processors are config-only, so no weights are
+    needed): ms per 640x480 image for OWLv2 at 960 px (transformers' PIL/scipy path vs our OpenCV port),
+    Grounding DINO at 800/1333, SAM at 1024, CLIPSeg at 352 (on the object crop);
   - milliseconds per image in each phase: `pre` (processor: resize/pad/normalise, tokenise, to device),
     `forward` (the model), `post` (boxes to pixels + NMS, or masks to the image + clip), and for sam
     `part_box` (the part detector's whole call); from the backends' own timers, batch size 4;
@@ -12,7 +15,7 @@ The models are tiny (32-128 px inputs, 2 layers), so `forward` is far below a re
 pre/post costs, which scale with the 640x480 input, dominate: read the numbers as the pipeline's overhead
 around a model, not as model speed.
 
-    .venv/bin/python tools/bench/bench_vision.py --images 16 --batch-sizes 1,2,4,8 --repeat 3
+    .venv/bin/python tools/bench/bench_vision.py --images 8 --batch-sizes 1,2,4,8 --repeat 2
 """
 
 from __future__ import annotations
@@ -103,11 +106,52 @@ def sam_reprompt(spec, imgs, device, repeat, **opts) -> tuple[float, float]:
     return cached * 1000 / len(imgs), fresh * 1000 / len(imgs)
 
 
+def real_size_pre(imgs, repeat: int) -> list[tuple[str, float]]:
+    """ms per 640x480 image of each processor at its released checkpoint's input size."""
+    from transformers import (
+        GroundingDinoImageProcessorPil,
+        Owlv2ImageProcessorPil,
+        SamImageProcessorPil,
+        ViTImageProcessorPil,
+    )
+
+    from stages.detect.owlv2 import owlv2_pixels
+    from stages.hf import to_pil
+
+    owl = Owlv2ImageProcessorPil(size={"height": 960, "width": 960})
+    gdino, sam = GroundingDinoImageProcessorPil(), SamImageProcessorPil()
+    clipseg = ViTImageProcessorPil(size={"height": 352, "width": 352}, image_mean=[0.485, 0.456, 0.406],
+                                   image_std=[0.229, 0.224, 0.225])
+    x0, y0, x1, y1 = (int(v) for v in BOX)
+
+    def crop(im):
+        return to_pil(np.ascontiguousarray(im[y0:y1, x0:x1]))
+
+    cases = [
+        ("owlv2 960 (transformers)", lambda im: owl(images=[to_pil(im)], return_tensors="pt")),
+        ("owlv2 960 (OpenCV port)", lambda im: owlv2_pixels(im, 960, owl.image_mean, owl.image_std)),
+        ("grounding-dino 800/1333", lambda im: gdino(images=[to_pil(im)], return_tensors="pt")),
+        ("sam 1024", lambda im: sam(images=[to_pil(im)], return_tensors="pt")),
+        ("clipseg 352 (object crop)", lambda im: clipseg(images=[crop(im)], return_tensors="pt")),
+    ]
+    out = []
+    for label, fn in cases:
+        fn(imgs[0])
+        best = float("inf")
+        for _ in range(repeat):
+            start = time.perf_counter()
+            for im in imgs:
+                fn(im)
+            best = min(best, time.perf_counter() - start)
+        out.append((label, best * 1000 / len(imgs)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--images", type=int, default=16)
+    ap.add_argument("--images", type=int, default=8)
     ap.add_argument("--batch-sizes", default="1,2,4,8")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="cpu, cuda or auto")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -136,6 +180,13 @@ def main() -> None:
         print(f"device {dev} ({gpu}); torch {torch.__version__}, {torch.get_num_threads()} threads; "
               f"{args.images} images of 640x480, tiny random models, best of {args.repeat}")
         print()
+        print("pre-processing at the released checkpoints' input sizes, ms per 640x480 image:")
+        real = real_size_pre(imgs, args.repeat)
+        for label, ms in real:
+            print(f"  {label:28s} {ms:8.1f}")
+        print(f"  OpenCV port vs transformers for owlv2: {real[0][1] / real[1][1]:.1f}x faster")
+        print()
+        print("tiny models, ms per image (batch size 4):")
         print(f"{'backend':28s} {'pre ms/img':>10s} {'forward':>8s} {'post':>7s} {'part_box':>8s}")
         for kind, label, spec, opts in backends:
             ph = phases(kind, spec, imgs, dev, **opts)

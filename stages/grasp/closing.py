@@ -83,32 +83,34 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     smax = int(np.ceil(outer * f_ax.max() / view.z_near + shift_max.max()))
     s = np.arange(-smax, smax + 1, dtype=np.float32)
 
-    # (M, K, S) sample pixels; +0.5 then truncation rounds (positions are >= 0 in the padded crop).
-    line_u = (cu + 0.5).astype(np.float32)[:, None] + s * au.astype(np.float32)[:, None]
-    line_v = (cv_ + 0.5).astype(np.float32)[:, None] + s * av.astype(np.float32)[:, None]
-    qu = (line_u[:, None, :] - off[:, :, None] * av.astype(np.float32)[:, None, None]).astype(np.int32)
-    qv = (line_v[:, None, :] + off[:, :, None] * au.astype(np.float32)[:, None, None]).astype(np.int32)
-    flat = qv * w
-    flat += qu
+    # (M, K, S) sample pixels as flat crop indices: the axis line's pixel plus the pad row's offset
+    # (each rounded on its own, within a pixel of the exact position).
+    line = np.rint(cv_[:, None] + s * av[:, None]).astype(np.int32) * w
+    line += np.rint(cu[:, None] + s * au[:, None]).astype(np.int32)  # (M, S)
+    pad = np.rint(off * au[:, None]).astype(np.int32) * w
+    pad += np.rint(-off * av[:, None]).astype(np.int32)  # (M, K)
+    flat = line[:, None, :] + pad[:, :, None]
     np.clip(flat, 0, h * w - 1, out=flat)  # a no-op: the crop's margin covers the fingers' reach
     zq = view.z.ravel()[flat]
     z_top = np.where(np.abs(s) <= 0.5 * length[:, None], zq[:, MID, :], np.inf).min(axis=1).astype(np.float64)
-    f_ax32 = f_ax.astype(np.float32)[:, None, None]
+    inner = 0.5 * opts.gripper_width
 
     def close(centre: np.ndarray, rows: slice = slice(None)):
         """Fingertip depth and jaw stops for grippers centred `centre` px along the axis from c0.
 
-        Each sample's surface point lies |s - centre| * depth / f metres from the gripper's centre:
-        the fingers (prisms along the approach) hold [gripper_width / 2, + finger_width] at every
-        depth, so whether a pixel is under a finger or between the jaws depends on its own depth."""
+        A sample's surface point lies |s - centre| * depth / f metres from the gripper's centre: the
+        fingers (prisms along the approach) hold [gripper_width / 2, + finger_width] at every depth,
+        so whether a pixel is under a finger or between the jaws depends on its own depth. As depth
+        bounds per (candidate, step): under a finger when lo <= depth <= hi, between the jaws below lo."""
+        scale = np.maximum(np.abs(s[None, :] - centre[:, None]) / f_ax[:, None], 1e-12)  # (M, S)
+        lo = (inner / scale).astype(np.float32)[:, None, :]
+        hi = (outer / scale).astype(np.float32)[:, None, :]
         z = zq[:, rows, :]
-        lateral = np.abs(s - centre.astype(np.float32)[:, None])[:, None, :] * z
-        lateral /= f_ax32
-        finger = (lateral >= np.float32(0.5 * opts.gripper_width)) & (lateral <= np.float32(outer))
+        finger = z >= lo
+        finger &= z <= hi
         z_floor = np.where(finger, z, np.inf).min(axis=(1, 2))
         tip = np.minimum(z_top + opts.depth_offset, z_floor - opts.clearance)
-        occ = z < tip.astype(np.float32)[:, None, None]
-        occ &= lateral < np.float32(0.5 * opts.gripper_width)  # between the open jaws, (M, K, S)
+        occ = z < np.minimum(lo, tip.astype(np.float32)[:, None, None])  # between the jaws, nearer than tips
         row_hit = occ.any(axis=2)  # (M, K)
         first = np.argmax(occ, axis=2)  # first occupied step per pad row, from jaw 1
         last = (len(s) - 1) - np.argmax(occ[:, :, ::-1], axis=2)

@@ -153,7 +153,7 @@ def test_concurrency_limit_holds(server):
         with lock:
             active["now"] += 1
             active["max"] = max(active["max"], active["now"])
-        time.sleep(0.05)
+        time.sleep(0.15)
         with lock:
             active["now"] -= 1
         return chat("Part: handle\nReason: r")

@@ -58,6 +58,8 @@ def test_report_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:
     n_grasps = sum(len(r["grasps"] or []) for r in records)
     assert f'<td>grasps</td><td class="num">{n_grasps}</td>' in html
     assert "run.json" in html and "hand-written" in html
+    # The gt segmenter's masks are the ground truth: every card says so.
+    assert html.count("IoU <b>1.000</b>") == sum(r["mask"] is not None for r in records) > 0
 
 
 def test_coco_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:

@@ -105,6 +105,10 @@ def write_run(root: Path, n_images: int = 6, store: bool = False) -> tuple[Path,
             "image_width": W,
             "image_height": H,
         }
+        if i % 2 == 0:  # AGD20K-style ground truth (a 0-255 png): the handle, shifted by 2 px
+            gt_path = img_dir / f"mug_{i:02d}_gt.png"
+            cv2.imwrite(str(gt_path), np.roll(masks["handle"], 2, axis=1).astype(np.uint8) * 255)
+            item["label_path"] = str(gt_path)
         det = {"label": "mug", "score": 0.9, "box": box}
         other = {"label": "bowl", "score": 0.6, "box": [2.0, 2.0, 20.0, 30.0]}
         for task, part, names in (

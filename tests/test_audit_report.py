@@ -255,3 +255,30 @@ def test_run_json_llm_sections_come_first() -> None:
     }
     assert [t.key for t in tables] == ["run-grounding_usage", "run-top", "run-config"]
     assert run_tables(None) == []
+
+
+def test_ground_truth_outline_and_iou(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    html = build_report(out, tmp_path / "report", sample=None, progress=False).read_text(encoding="utf-8")
+    with_gt = [r for r in rows if r["label_path"] and Path(r["rgb_path"]).is_file()]
+    assert with_gt
+    for rec in with_gt:
+        truth = cv2.imread(rec["label_path"], cv2.IMREAD_GRAYSCALE) > 0
+        pred = decode_mask(rec["mask"]) if rec["mask"] else np.zeros_like(truth)
+        want = (pred & truth).sum() / (pred | truth).sum()
+        assert f"IoU <b>{want:.3f}</b> (mask {pred.sum()} px, ground truth {truth.sum()} px)" in html
+    assert html.count("IoU <b>") == len(with_gt)
+    # The outline is drawn in the ground-truth colour, and only when asked.
+    rec = next(r for r in with_gt if r["mask"])
+    rgb = cv2.cvtColor(cv2.imread(rec["rgb_path"]), cv2.COLOR_BGR2RGB)
+    truth = cv2.imread(rec["label_path"], cv2.IMREAD_GRAYSCALE) > 0
+    magenta = np.array(overlay.GT)
+    near = lambda img: (np.abs(img.astype(int) - magenta).max(axis=2) < 60).sum()  # noqa: E731
+    assert near(overlay.render(rgb, rec, gt=truth).image) > 20
+    assert near(overlay.render(rgb, rec).image) == 0
+    html = build_report(out, tmp_path / "r2", with_gt=False, progress=False).read_text(encoding="utf-8")
+    assert "IoU <b>" not in html
+    # A broken ground-truth file is a note on the card, not a failed report.
+    Path(with_gt[0]["label_path"]).write_bytes(b"not a png")
+    html = build_report(out, tmp_path / "r3", progress=False).read_text(encoding="utf-8")
+    assert "ground truth not shown: label file is not a readable image" in html

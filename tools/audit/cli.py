@@ -37,6 +37,10 @@ def audit(
         int, typer.Option("--max-side", min=64, help="Longest side of the overlays (px).")
     ] = 640,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    gt: Annotated[
+        bool,
+        typer.Option("--gt/--no-gt", help="Outline the ground truth (when the manifest has it), with IoU."),
+    ] = True,
     store: Annotated[
         Path | None,
         typer.Option(
@@ -73,6 +77,7 @@ def audit(
             max_side=max_side,
             progress=progress,
             store=store,
+            with_gt=gt,
         )
     except (RunError, ValueError) as exc:
         typer.echo(f"oval audit: {exc}", err=True)

@@ -24,6 +24,7 @@ OBJECT = (0, 165, 255)
 DETECTION = (190, 190, 190)
 BEST_GRASP = (0, 0, 255)
 GRASP = (0, 230, 255)
+GT = (255, 0, 255)
 MAX_GRASPS = 10
 MAX_ZOOM = 4.0
 
@@ -159,11 +160,12 @@ def render(
     max_side: int = 640,
     missing: str = "",
     region: tuple[int, int, int, int] | None = None,
+    gt: np.ndarray | None = None,
 ) -> Overlay:
     """The overlay of one record on its RGB image (HxWx3 uint8 RGB; None draws a grey placeholder).
 
     The drawing's longest side is at most `max_side`; with `region` (x0, y0, x1, y1 in image pixels)
-    only that part is drawn, enlarged up to MAX_ZOOM times.
+    only that part is drawn, enlarged up to MAX_ZOOM times. `gt` (HxW bool) is outlined in magenta.
     """
     notes: list[str] = []
     if rgb is None:
@@ -188,6 +190,11 @@ def render(
             mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
         mask = cv2.resize(mask[y0:y1, x0:x1].view(np.uint8), size, interpolation=cv2.INTER_NEAREST)
         _tint(img, mask)
+
+    if gt is not None and gt.shape == (h, w):
+        outline = cv2.resize(gt[y0:y1, x0:x1].view(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+        contours, _ = cv2.findContours(outline, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(img, contours, -1, GT, 1, cv2.LINE_AA)
 
     chosen = rec.get("object_box")
     for det in rec.get("detections") or []:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from html import escape
 from typing import Any
 
-from tools.audit.overlay import BEST_GRASP, DETECTION, GRASP, MASK, OBJECT
+from tools.audit.overlay import BEST_GRASP, DETECTION, GRASP, GT, MASK, OBJECT
 from tools.audit.summary import NONE, Table
 
 # The first column of these summary tables filters the record list when clicked.
@@ -25,6 +25,7 @@ class Card:
     notes: list[str]
     # (key, prompts.entry_view or None when the store lacks it); None: no store was read
     prompts: list[tuple[str, dict[str, Any] | None]] | None = None
+    gt: dict[str, Any] | None = None  # {"iou", "pred_px", "gt_px"} when the record has ground truth
 
 
 @dataclass
@@ -179,6 +180,14 @@ def card_html(card: Card, anchor: str, lazy: bool = False) -> str:
     rows.append(_row("parts tried", _parts(rec) + after))
     if rec.get("mask_score") is not None:
         rows.append(_row("mask score", f"{rec['mask_score']:.3f}"))
+    if card.gt is not None:
+        g = card.gt
+        rows.append(
+            _row(
+                "ground truth",
+                f"IoU <b>{g['iou']:.3f}</b> (mask {g['pred_px']} px, ground truth {g['gt_px']} px)",
+            )
+        )
     rows.append(_row("grasps", _grasps(rec)))
     if rec.get("error"):
         rows.append(_row("error", f'<span class="error">{_e(rec["error"])}</span>'))
@@ -234,6 +243,7 @@ def page_html(
             _swatch(MASK, "part mask"),
             _swatch(BEST_GRASP, "best grasp"),
             _swatch(GRASP, "other grasps (jaws, centre)"),
+            _swatch(GT, "ground truth outline"),
         ]
     )
     raw = ""

@@ -15,11 +15,13 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
+from schemas.rle import decode_mask
 from schemas.status import Status
 from stages.errors import InputError
 from stages.io import load_rgb
 from tools.audit import overlay
 from tools.audit.data import load_records, load_run_json
+from tools.audit.gt import gt_mask, iou
 from tools.audit.page import Card, View, page_html
 from tools.audit.prompts import PromptLookup, entry_view, store_path
 from tools.audit.runinfo import run_tables, status_mismatch
@@ -84,8 +86,34 @@ def _prompts(rec: dict, lookup: PromptLookup | None) -> list[tuple[str, dict | N
     return out
 
 
+def _truth(rec: dict, rgb: np.ndarray | None, with_gt: bool) -> tuple[np.ndarray | None, dict | None, str]:
+    """The record's ground truth (to outline), its IoU figures, and a note when it cannot be read."""
+    if not with_gt or rgb is None or not rec.get("label_path"):
+        return None, None, ""
+    try:
+        truth = gt_mask(rec, rgb.shape[:2])
+    except InputError as exc:
+        return None, None, f"ground truth not shown: {exc}"
+    if truth is None:
+        return None, None, ""
+    pred = decode_mask(rec["mask"]) if rec.get("mask") else None
+    if pred is not None and pred.shape != truth.shape:
+        return truth, None, "ground truth and mask differ in size: no IoU"
+    info = {
+        "iou": iou(pred, truth),
+        "pred_px": int(pred.sum()) if pred is not None else 0,
+        "gt_px": int(truth.sum()),
+    }
+    return truth, info, ""
+
+
 def _render_all(
-    rows: list[dict], img_dir: Path, max_side: int, progress: bool, lookup: PromptLookup | None = None
+    rows: list[dict],
+    img_dir: Path,
+    max_side: int,
+    progress: bool,
+    lookup: PromptLookup | None = None,
+    with_gt: bool = True,
 ) -> list[tuple[str, Card]]:
     cards: list[tuple[str, Card]] = []
     cached_path: str | None = None
@@ -101,7 +129,10 @@ def _render_all(
             except InputError as exc:
                 cached_err = str(exc)
         key = record_key(rec["item_id"], rec["task"])[:16]
-        drawn = overlay.render(cached, rec, max_side=max_side, missing=cached_err)
+        truth, gt_info, gt_note = _truth(rec, cached, with_gt)
+        drawn = overlay.render(cached, rec, max_side=max_side, missing=cached_err, gt=truth)
+        if gt_note:
+            drawn.notes.append(gt_note)
         views = [_write(drawn.image, img_dir, f"{key}.jpg", "whole image")]
         shape = drawn.image.shape[:2] if cached is None else cached.shape[:2]
         region = overlay.focus_region(rec, shape) if cached is not None else None
@@ -109,9 +140,9 @@ def _render_all(
             region is not None
             and (region[2] - region[0]) * (region[3] - region[1]) < ZOOM_BELOW * shape[0] * shape[1]
         ):
-            zoom = overlay.render(cached, rec, max_side=max_side // 2, region=region)
+            zoom = overlay.render(cached, rec, max_side=max_side // 2, region=region, gt=truth)
             views.append(_write(zoom.image, img_dir, f"{key}_zoom.jpg", "zoom"))
-        cards.append((f"r-{key}", Card(rec, views, drawn.notes, _prompts(rec, lookup))))
+        cards.append((f"r-{key}", Card(rec, views, drawn.notes, _prompts(rec, lookup), gt_info)))
     return cards
 
 
@@ -130,12 +161,14 @@ def build_report(
     max_side: int = 640,
     progress: bool = True,
     store: Path | None = None,
+    with_gt: bool = True,
 ) -> Path:
     """Write the audit report of the run in `out_dir` to `report_dir`; returns the path of index.html.
 
     The summary covers every record of the run; the record list shows those matching `statuses` and
     `tasks`, at most `sample` of them (None: all), chosen by a hash of (item_id, task). The prompts
-    behind each record are read from `store` (default: OUT/prompt-store, when there is one).
+    behind each record are read from `store` (default: OUT/prompt-store, when there is one). With
+    `with_gt`, a record whose manifest row has ground truth gets its outline and the mask's IoU.
     """
     out_dir, report_dir = Path(out_dir), Path(report_dir)
     table = load_records(out_dir)
@@ -147,7 +180,7 @@ def build_report(
     lookup = PromptLookup(spath) if spath is not None else None
     img_dir = _prepare_dir(report_dir)
     try:
-        cards = _render_all(rows, img_dir, max_side, progress, lookup)
+        cards = _render_all(rows, img_dir, max_side, progress, lookup, with_gt)
     finally:
         if lookup is not None:
             lookup.close()

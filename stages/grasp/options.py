@@ -27,8 +27,8 @@ class AntipodalOptions:
     depth_sigma: float = 1.0  # Gaussian smoothing of the depth before gradients (px), Dex-Net's default
     edge_slope: float = 0.5  # |dz/dx| (metric slope) above which a mask pixel is a contact candidate
     depth_offset: float = 0.02  # how far the fingertips go below the top of the part (m)
-    min_depth_offset: float = 0.003  # the least finger penetration accepted after the collision limit (m)
-    clearance: float = 0.002  # kept between the fingertips and the surface under the open fingers (m)
+    min_depth_offset: float = 0.005  # the least finger penetration accepted after the collision limit (m)
+    clearance: float = 0.003  # kept between the fingertips and the surface under the open fingers (m)
     min_mask_px: int = 30  # smaller masks give `no_grasp`
     max_edges: int = 300  # contact candidates kept (random subsample above this)
     max_candidates: int = 120  # antipodal pairs refined (random subsample above this)

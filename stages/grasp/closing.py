@@ -79,7 +79,7 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     f_pp = 1.0 / np.sqrt((av / fx) ** 2 + (au / fy) ** 2)  # ... and along the pad
     off = PAD_ROWS[None, :] * (opts.finger_height * f_pp / z_c).astype(np.float32)[:, None]  # (M, K)
     outer = 0.5 * opts.gripper_width + opts.finger_width  # the fingers' outer faces (m from the centre)
-    shift_max = 0.25 * opts.gripper_width * f_ax / z_c  # how far the gripper may move to centre (px)
+    shift_max = 0.15 * opts.gripper_width * f_ax / z_c  # how far the gripper may move to centre (px)
     smax = int(np.ceil(outer * f_ax.max() / view.z_near + shift_max.max()))
     s = np.arange(-smax, smax + 1, dtype=np.float32)
 
@@ -172,7 +172,7 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
     support = (touch1.mean(axis=1) + touch2.mean(axis=1)) * 0.5 * valid.sum(1) / np.maximum(between.sum(1), 1)
 
     checks = (
-        ("the jaws stop off-centre beyond a quarter of the opening", centred),
+        ("the jaws stop off-centre by more than 15 % of the opening", centred),
         ("no room for the fingers above the surface under them", (tip - z_top) >= opts.min_depth_offset),
         ("the jaws close on nothing", row_hit.any(axis=1)),
         ("a contact or the centre falls outside the part mask", on_part),

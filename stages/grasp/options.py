@@ -31,7 +31,7 @@ class AntipodalOptions:
     clearance: float = 0.003  # kept between the fingertips and the surface under the open fingers (m)
     min_mask_px: int = 30  # smaller masks give `no_grasp`
     max_edges: int = 300  # contact candidates kept (random subsample above this)
-    max_candidates: int = 120  # antipodal pairs refined (random subsample above this)
+    max_candidates: int = 80  # antipodal pairs refined (random subsample above this)
     nms_radius: float = 0.01  # grasps whose centres are closer than this (m) ...
     nms_angle: float = 30.0  # ... and whose axes differ by less than this (deg) are suppressed
     score_weights: tuple[float, float, float] = (0.6, 0.2, 0.2)  # force closure, centrality, depth support

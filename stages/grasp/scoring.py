@@ -40,17 +40,30 @@ def nms(
     scores: np.ndarray, centres_m: np.ndarray, angles: np.ndarray, radius: float, angle_deg: float, k: int
 ) -> np.ndarray:
     """Greedy NMS: indices of up to k grasps, best first. A grasp is suppressed by a better one whose
-    3-D centre is within `radius` (m) and whose axis is within `angle_deg` (axes are lines: mod pi)."""
+    3-D centre is within `radius` (m) and whose axis is within `angle_deg` (axes are lines: mod pi).
+    Works on the best 4k first and falls back to all of them when that leaves fewer than k."""
+    order = np.lexsort((np.arange(len(scores)), -scores))
+    if len(order) > 4 * k:
+        keep = _greedy(order[: 4 * k], centres_m, angles, radius, angle_deg, k)
+        if len(keep) >= k:
+            return keep
+    return _greedy(order, centres_m, angles, radius, angle_deg, k)
+
+
+def _greedy(
+    order: np.ndarray, centres_m: np.ndarray, angles: np.ndarray, radius: float, angle_deg: float, k: int
+) -> np.ndarray:
+    centres_m, angles = centres_m[order], angles[order]
     d2 = ((centres_m[:, None, :] - centres_m[None, :, :]) ** 2).sum(-1)
     da = np.abs(np.mod(angles[:, None] - angles[None, :] + np.pi / 2, np.pi) - np.pi / 2)
     close = (d2 < radius * radius) & (da < np.deg2rad(angle_deg))
-    suppressed = np.zeros(len(scores), dtype=bool)
+    suppressed = np.zeros(len(order), dtype=bool)
     keep: list[int] = []
-    for idx in np.lexsort((np.arange(len(scores)), -scores)).tolist():
-        if suppressed[idx]:
+    for i in range(len(order)):
+        if suppressed[i]:
             continue
-        keep.append(idx)
+        keep.append(i)
         if len(keep) >= k:
             break
-        suppressed |= close[idx]
-    return np.asarray(keep, dtype=np.int64)
+        suppressed |= close[i]
+    return order[np.asarray(keep, dtype=np.int64)]

@@ -114,8 +114,11 @@ class GroundingDinoDetector(HFBackend):
         tok = self.processor.tokenizer
         groups: list[list[str]] = [[]]
         used = 2  # [CLS] ... [SEP]
+        costs = self.__dict__.setdefault("_costs", {})
         for name in names:
-            cost = len(tok(self.phrase(name), add_special_tokens=False)["input_ids"]) + 1  # + '.'
+            if name not in costs:
+                costs[name] = len(tok(self.phrase(name), add_special_tokens=False)["input_ids"]) + 1  # + '.'
+            cost = costs[name]
             if cost + 2 > self.max_text_len:
                 raise SpecError(f"[detector] name {name!r} is too long for the model's {self.max_text_len} tokens")
             if groups[-1] and used + cost > self.max_text_len:

@@ -103,6 +103,7 @@ class GroundingDinoDetector(HFBackend):
         self.model = load_model("detector", GroundingDinoForObjectDetection, self.ckpt, self.opts, device, dtype)
         tok_max = int(getattr(self.processor.tokenizer, "model_max_length", 10**6) or 10**6)
         self.max_text_len = min(int(self.model.config.max_text_len), tok_max)
+        self._costs: dict[str, int] = {}  # tokens per name (+ its '.')
         return self.model
 
     def phrase(self, name: str) -> str:
@@ -114,11 +115,10 @@ class GroundingDinoDetector(HFBackend):
         tok = self.processor.tokenizer
         groups: list[list[str]] = [[]]
         used = 2  # [CLS] ... [SEP]
-        costs = self.__dict__.setdefault("_costs", {})
         for name in names:
-            if name not in costs:
-                costs[name] = len(tok(self.phrase(name), add_special_tokens=False)["input_ids"]) + 1  # + '.'
-            cost = costs[name]
+            if name not in self._costs:
+                self._costs[name] = len(tok(self.phrase(name), add_special_tokens=False)["input_ids"]) + 1  # + '.'
+            cost = self._costs[name]
             if cost + 2 > self.max_text_len:
                 raise SpecError(f"[detector] name {name!r} is too long for the model's {self.max_text_len} tokens")
             if groups[-1] and used + cost > self.max_text_len:

@@ -108,7 +108,7 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
         z = zq[:, rows, :]
         finger = z >= lo
         finger &= z <= hi
-        z_floor = np.where(finger, z, np.inf).min(axis=(1, 2))
+        z_floor = np.min(z, axis=(1, 2), where=finger, initial=np.inf)
         tip = np.minimum(z_top + opts.depth_offset, z_floor - opts.clearance)
         occ = z < np.minimum(lo, tip.astype(np.float32)[:, None, None])  # between the jaws, nearer than tips
         row_hit = occ.any(axis=2)  # (M, K)

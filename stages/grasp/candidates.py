@@ -2,10 +2,10 @@
 vectorised).
 
 Dex-Net's `AntipodalDepthImageGraspSampler` compares every edge pixel with every other one and then
-walks the survivors in a Python loop. Here each candidate casts a few rays across the part, within its
-friction cone and the gripper's opening, so only pairs that can be antipodal are ever formed, and every
-filter is an array operation. Work happens on a
-crop around the mask, large enough for the open fingers.
+walks the survivors in a Python loop. Here each candidate casts a ray across the part, up to the
+gripper's opening, and pairs with the first steep pixel whose normal lies in its friction cone, so only
+pairs that can be antipodal are ever formed, and every filter is an array operation. Work happens on a
+crop around the mask, large enough for the open fingers; gradients only on the mask's box.
 """
 
 from __future__ import annotations

@@ -3,10 +3,10 @@
 For each candidate (a centre and a closing axis in the image) the two fingers are modelled as boxes of
 finger_width x finger_height (m) that reach along the approach (the camera's z) down to the fingertips,
 at gripper_width / 2 from the centre; a surface point is under a finger when its own depth puts it
-there. The fingertip depth is `depth_offset` below the
-top of the part, raised until the open fingers clear the nearest surface under their footprints by
-`clearance`. The jaws then close along the axis over the depth image: a jaw stops at the first pixel
-under its pad that is nearer than the fingertips. Those pixels are the contacts; their depth-gradient
+there. The fingertip depth is `depth_offset` below the top of the part, raised until every surface
+under the open fingers is `clearance` farther. The jaws then close along the axis over the depth image:
+a jaw stops at the first pixel under its pad that is nearer than the fingertips. The gripper is centred
+between the two stops and checked again; the stopping pixels are the contacts, and their depth-gradient
 normals give the smallest friction coefficient at which the pair is force-closure.
 """
 
@@ -37,7 +37,7 @@ class Closed:
     support: np.ndarray  # (M,) pad contact fraction x valid-depth fraction, in [0, 1]
     axis: np.ndarray  # (M, 2) unit jaw axis (pixels), from jaw 1 to jaw 2
     centre: np.ndarray  # (M, 2) the gripper's centre (pixels): midway between where the jaws stop
-    index: np.ndarray  # (M,) positions of these candidates in the input
+    index: np.ndarray  # (M,) positions of these candidates in the input pairs
     rejected: Counter  # why the other candidates were dropped
 
     def __len__(self) -> int:

@@ -38,7 +38,9 @@ class AntipodalPlanner:
         self._planes: OrderedDict[tuple, np.ndarray | None] = OrderedDict()
 
     def setup(self) -> None:
-        """Nothing to load."""
+        """Import open3d (for the table plane) once per worker, before the first record is timed."""
+        if self.options.extrinsics is None:
+            import open3d  # noqa: F401
 
     def info(self) -> dict[str, Any]:
         return {

@@ -246,7 +246,7 @@ class HFBackend:
     backend = ""
     default_checkpoint: str | None = None
     OPTIONS: dict[str, Any] = {}
-    IGNORED: tuple[str, ...] = ("run_detector",)
+    IGNORED: tuple[str, ...] = ("run_detector", "run_detector_options")  # what the pipeline passes to all
 
     def __init__(self, arg: str, **options: Any):
         section = self.kind

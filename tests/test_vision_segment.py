@@ -227,3 +227,14 @@ def test_vlpart_spec_argument_is_checked(tmp_path):
         parse_arg(f"{cfg},{tmp_path / 'w.pth'}")
     (tmp_path / "w.pth").write_bytes(b"")
     assert parse_arg(f"{cfg}, {tmp_path / 'w.pth'}") == (cfg, tmp_path / "w.pth")
+
+
+def test_sam_part_detector_inherits_the_run_detectors_options(models):
+    run = {"run_detector": f"owlv2:{models['owlv2']}", "run_detector_options": {"threshold": 0.3, "batch_size": 8}}
+    seg = SEGMENTERS.create(f"sam:{models['sam']}", **run)
+    assert seg.part_detector.threshold == 0.3  # batch_size is the detect stage's own, not inherited
+    assert SEGMENTERS.create(f"sam:{models['sam']}", part_threshold=0.7, **run).part_detector.threshold == 0.7
+    own = SEGMENTERS.create(f"sam:{models['sam']}", part_detector=f"owlv2:{models['owlv2']}", **run)
+    assert own.part_detector.threshold == 0.5  # an explicit part_detector does not inherit
+    # the other segmenters accept (and ignore) what the pipeline passes to every segmenter
+    SEGMENTERS.create(f"clipseg:{models['clipseg']}", **run)

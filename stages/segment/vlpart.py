@@ -59,7 +59,7 @@ class _VLPart:
             raise SpecError(f"[{section}] {', '.join(missing)} not importable. {INSTALL_HINT}; "
                             f"or use {ALTERNATIVES[section]}")
         self.section = section
-        self.opts = check_options(section, "vlpart", options, OPTIONS, ignore=("run_detector",))
+        self.opts = check_options(section, "vlpart", options, OPTIONS, ignore=("run_detector", "run_detector_options"))
         check_range(section, "threshold", self.opts["threshold"], 0.0, 1.0)
         self.threshold = float(self.opts["threshold"])
         self.config_path, self.weights_path = parse_arg(arg)

@@ -276,6 +276,7 @@ def test_poses_do_not_depend_on_the_pixel_scale():
         ("too_wide", "gripper"),
         ("shape_mismatch", "differ in shape"),
         ("bad_intrinsics", "intrinsics"),
+        ("null_intrinsics", "intrinsics"),
     ],
 )
 def test_no_grasp_gives_a_reason_and_never_raises(case, expect):
@@ -295,6 +296,8 @@ def test_no_grasp_gives_a_reason_and_never_raises(case, expect):
         mask = mask[:-1]
     elif case == "bad_intrinsics":
         intr = (0.0, F, 320.0, 240.0)
+    elif case == "null_intrinsics":
+        intr = (None, F, 320.0)
     res = planner().plan(GraspRequest(depth, mask, intr, {}))
     assert res.grasps == []
     assert expect in res.reason, res.reason

@@ -59,9 +59,12 @@ class AntipodalPlanner:
         opts = self.options
         depth = np.asarray(request.depth, dtype=np.float32)
         mask = np.asarray(request.mask, dtype=bool)
-        intr = tuple(float(v) for v in request.intrinsics)
+        try:
+            intr = tuple(float(v) for v in request.intrinsics)
+        except (TypeError, ValueError):
+            intr = ()
         if len(intr) != 4:
-            raise NoGrasp(f"intrinsics must be [fx, fy, cx, cy], got {list(request.intrinsics)}")
+            raise NoGrasp(f"bad intrinsics {request.intrinsics!r}: expected [fx, fy, cx, cy]")
         rng = np.random.default_rng(opts.seed)
         view = make_view(depth, mask, intr, opts)
         edges = edge_pixels(view, opts, rng)

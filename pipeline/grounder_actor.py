@@ -137,6 +137,22 @@ class RemoteGrounder:
             return _copy(hit[1])
         raise GroundingError(hit[1], Status(hit[2]), hit[3])
 
+    def prefetch(self, calls: list[tuple[str, tuple]]) -> None:
+        """Ask many questions at once (e.g. every distinct question of a batch): one actor call each, all
+        in flight together, answers into the memo. Errors are kept or dropped as in `_call`; the later
+        call raises them."""
+        todo: dict[tuple, Any] = {}
+        for method, args in calls:
+            if method not in METHODS:
+                raise ValueError(f"unknown grounder method {method!r}")
+            args = tuple(list(a) if isinstance(a, list | tuple) else a for a in args)
+            key = _question_key(method, args)
+            if key not in self._memo and key not in todo:
+                todo[key] = self._handle.ask.remote(method, *args)
+        for key, hit in zip(todo, ray.get(list(todo.values())), strict=True):
+            if hit[0] == "ok" or hit[2] == Status.LLM_UNPARSED.value:
+                self._memo[key] = hit
+
     def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
         return self._call("choose_objects", task, list(objects))
 

@@ -94,3 +94,20 @@ def test_the_drivers_key_reaches_the_actor_but_no_option_or_store(ray_local, tmp
     for p in (tmp_path / "store").rglob("*"):
         if p.is_file():
             assert secret.encode() not in p.read_bytes()
+
+
+def test_prefetch_asks_a_batch_of_questions_at_once(actor_env):
+    import time
+
+    srv, handle, RemoteGrounder = actor_env  # the brain takes 0.3 s per request
+    g = RemoteGrounder(handle)
+    calls = [("choose_part", ("cut", "knife")), ("choose_part", ("contain", "mug")),
+             ("choose_objects", ("cut", ["knife", "mug"])), ("alternatives", ("contain", "mug", ["inner body"])),
+             ("choose_part", ("cut", "knife"))]
+    t = time.perf_counter()
+    g.prefetch(calls)
+    wall = time.perf_counter() - t
+    assert len(srv.requests) == 4 and wall < 4 * 0.3
+    assert g.choose_part("contain", "mug").parts == ["inner body"]
+    assert g.choose_objects("cut", ["knife", "mug"]).objects == ["knife"]
+    assert g.usage()["actor_calls"] == 4 and g.memo_hits == 2

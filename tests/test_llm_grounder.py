@@ -193,3 +193,17 @@ def test_openai_without_a_key_is_a_clear_error(monkeypatch):
     g = GROUNDERS.create("openai:gpt-4o", store="none")
     with pytest.raises(SpecError, match=r"\$OPENAI_API_KEY is not set"):
         g.setup()
+
+
+def test_prefetch_sends_distinct_questions_concurrently(tmp_path):
+    import time
+
+    with LLMServer(PaperBrain(TABLE, slow_s=0.3)) as srv:
+        g = grounder(srv, tmp_path / "s")
+        calls = [("choose_part", ("cut", "knife")), ("choose_part", ("grasp", "mug")),
+                 ("choose_objects", ("cut", ["knife", "scissors"])), ("choose_part", ("cut", "knife"))]
+        t = time.perf_counter()
+        g.prefetch(calls)
+        assert time.perf_counter() - t < 3 * 0.3
+        assert len(srv.requests) == 3
+        assert g.choose_part("grasp", "mug").parts == ["handle"] and len(srv.requests) == 3

@@ -174,6 +174,23 @@ class OpenAIGrounder:
         ans, key = self._ask("alternatives", ("alternatives", task, object_name, tuple(tried)), build)
         return PartChoice(list(ans.names), ans.reason, [key])
 
+    def prefetch(self, calls: list[tuple[str, tuple]]) -> None:
+        """Ask many questions at once (up to max_concurrency in flight): answers go into the memo and
+        the store; failures are left for the later call to raise (or, for a server error, to retry)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        def one(call: tuple[str, tuple]) -> None:
+            method, args = call
+            if method not in ("choose_objects", "choose_part", "alternatives"):
+                raise ValueError(f"unknown grounder method {method!r}")
+            try:
+                getattr(self, method)(*args)
+            except GroundingError:
+                pass
+
+        with ThreadPoolExecutor(max_workers=int(self.opts["max_concurrency"])) as pool:
+            list(pool.map(one, calls))
+
     def info(self) -> dict[str, Any]:
         return {
             "spec": self.spec,

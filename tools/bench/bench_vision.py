@@ -15,12 +15,13 @@ The models are tiny (32-128 px inputs, 2 layers), so `forward` is far below a re
 pre/post costs, which scale with the 640x480 input, dominate: read the numbers as the pipeline's overhead
 around a model, not as model speed.
 
-    .venv/bin/python tools/bench/bench_vision.py --images 8 --batch-sizes 1,2,4,8 --repeat 2
+    .venv/bin/python tools/bench/bench_vision.py --images 8 --batch-sizes 1,2,4,8 --repeat 3 --threads 1
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -154,9 +155,13 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="cpu, cuda or auto")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     args = ap.parse_args()
     batches = [int(b) for b in args.batch_sizes.split(",")]
     import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     with tempfile.TemporaryDirectory() as tmp:
         m = {
@@ -177,7 +182,9 @@ def main() -> None:
         dev = "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device
         dev = "cpu" if dev == "auto" else dev
         gpu = torch.cuda.get_device_name(0) if dev.startswith("cuda") else "not run on GPU"
-        print(f"device {dev} ({gpu}); torch {torch.__version__}, {torch.get_num_threads()} threads; "
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        print(f"device {dev} ({gpu}); torch {torch.__version__}, {torch.get_num_threads()} threads, "
+              f"{os.cpu_count()} CPUs, load average {load:.1f}; "
               f"{args.images} images of 640x480, tiny random models, best of {args.repeat}")
         print()
         print("pre-processing at the released checkpoints' input sizes, ms per 640x480 image:")

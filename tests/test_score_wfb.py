@@ -7,6 +7,7 @@ import pytest
 from scipy import ndimage
 from test_score_reference import EPS, fspecial_gaussian_loops, steps, wfb_reference
 
+from tools.score import wfb as wfb_module
 from tools.score.wfb import crop_box, fspecial_gaussian, gaussian_1d, wfb
 
 # 1-D factor of fspecial('gaussian', 7, 5), by hand: exp(-x^2/50) for x = 0, 1, 2, 3.
@@ -138,23 +139,58 @@ def _random_case(rng: np.random.Generator, kind: int) -> tuple[np.ndarray, np.nd
     return fg, gt
 
 
-def test_fast_equals_definition_on_random_cases():
+@pytest.fixture(params=["scipy", "opencv"])
+def nearest_path(request, monkeypatch):
+    """Run a test through each exact nearest-GT path (scipy feature transform, OpenCV + offsets)."""
+    monkeypatch.setattr(wfb_module, "LARGE_GT", 10**9 if request.param == "scipy" else 0)
+    return request.param
+
+
+def test_fast_equals_definition_on_random_cases(nearest_path):
     rng = np.random.default_rng(7)
     worst = 0.0
-    for kind in range(150):
+    for kind in range(300):
         fg, gt = _random_case(rng, kind)
         worst = max(worst, abs(wfb(fg, gt) - wfb_reference(fg, gt)))
     assert worst < 1e-12
 
 
-def test_fast_equals_definition_full_frame():
+def test_fast_equals_definition_full_frame(nearest_path):
     # a 640x480 frame: object-sized GT near the border, a shifted and noisy prediction
     gt = np.zeros((480, 640), bool)
     gt[300:480, 500:640] = True
     gt[100:140, 50:400] = True
+    gt[200:260:3, 200:300:4] = True  # a lattice: many equidistant GT pixels
     fg = np.roll(gt, (7, -5), (0, 1)).astype(float)
     fg[0:30, 0:30] = 0.7
     assert abs(wfb(fg, gt) - wfb_reference(fg, gt)) < 1e-12
+    # the longest distances a frame has: GT in one corner, false positives in the opposite one
+    gt2 = np.zeros((480, 640), bool)
+    gt2[470:480, 630:640] = True
+    fg2 = gt2.astype(float)
+    fg2[0:5, 0:7] = 1.0
+    fg2[0, 300] = 0.4
+    assert abs(wfb(fg2, gt2) - wfb_reference(fg2, gt2)) < 1e-12
+
+
+def test_scipy_tie_rule_is_smallest_column_then_row():
+    # The OpenCV path relies on this: among equidistant nearest GT pixels scipy returns the one with the
+    # smallest column, then the smallest row. Checked by brute force on scattered GT (many ties).
+    rng = np.random.default_rng(2)
+    ties = 0
+    for _ in range(60):
+        gt = rng.random((14, 17)) < rng.uniform(0.03, 0.4)
+        if not gt.any():
+            continue
+        _, (iy, ix) = ndimage.distance_transform_edt(~gt, return_indices=True)
+        gy, gx = np.nonzero(gt)
+        for y, x in zip(*np.nonzero(~gt), strict=True):
+            d2 = (gy - y) ** 2 + (gx - x) ** 2
+            best = d2 == d2.min()
+            ties += int(best.sum() > 1)
+            cands = sorted(zip(gx[best], gy[best], strict=True))  # (column, row)
+            assert (ix[y, x], iy[y, x]) == cands[0]
+    assert ties > 500
 
 
 def test_crop_box_covers_gt_margin_and_prediction():

@@ -9,10 +9,21 @@ smallest crop where that is exact:
 
 So the crop is the bounding box of (GT grown by 3 px) and (FG > 0), clipped to the image. Where the crop
 touches the image border the zero padding of `imfilter` is the image's own; elsewhere the filter only
-reads real pixels for the GT pixels it matters on. The distance transform is scipy's (same algorithm and
-tie-breaking as the common Python port, which matters: at equidistant GT pixels the choice of index
-changes `Et`); the 7x7 Gaussian is applied as two 7-tap passes (`cv2.sepFilter2D`, float64, zero
-border), which equals the 2-D `fspecial('gaussian', 7, 5)` kernel up to rounding.
+reads real pixels for the GT pixels it matters on. The 7x7 Gaussian is applied as two 7-tap passes
+(`cv2.sepFilter2D`, float64, zero border), equal to `fspecial('gaussian', 7, 5)` up to rounding.
+
+Which nearest GT pixel `Et` copies matters where several are equidistant. The reference is scipy's
+`distance_transform_edt` (what the usual Python port calls): among the nearest GT pixels it returns the
+one with the smallest column, then the smallest row (its second pass keeps the first minimum along each
+row, its first pass the first along each column; `tests/test_score_wfb.py` checks this by brute force).
+Two exact ways to get the same `Et` and distances, chosen by GT area (same values either way):
+
+- small GT: scipy's feature transform itself, on the crop (the crop holds every GT pixel, so its
+  indices equal the full frame's);
+- large GT (scipy's cost grows with it): OpenCV's exact distance transform (`DIST_MASK_PRECISE`;
+  squared distances are integers, recovered exactly from its float32 output), then, for the pixels
+  within 3 px of GT only (the only ones `EA` reads), the nearest GT pixel found among the offsets of
+  that squared length, taken in (column, row) order -- the same tie rule.
 """
 
 from __future__ import annotations
@@ -26,6 +37,19 @@ KERNEL_SIZE = 7
 KERNEL_SIGMA = 5.0
 HALF = KERNEL_SIZE // 2
 B_DECAY = np.log(0.5) / 5.0  # B = 2 - exp(log(1 - 0.5) / 5 * Dst)
+LARGE_GT = 40_000  # GT pixels; above this the OpenCV path is faster (scipy's cost grows with GT area)
+
+# Offsets to a nearest GT pixel from a pixel within HALF px (Chebyshev) of GT: squared length <= 2 HALF^2,
+# grouped by squared length, each group in scipy's tie order (column first, then row).
+_REACH = int(np.ceil(np.sqrt(2.0) * HALF))
+_OFFSETS: dict[int, list[tuple[int, int]]] = {}
+for _dx in range(-_REACH, _REACH + 1):
+    for _dy in range(-_REACH, _REACH + 1):
+        if 0 < _dx * _dx + _dy * _dy <= 2 * HALF * HALF:
+            _OFFSETS.setdefault(_dx * _dx + _dy * _dy, []).append((_dx, _dy))
+for _group in _OFFSETS.values():
+    _group.sort()
+_BOX = np.ones((KERNEL_SIZE, KERNEL_SIZE), np.uint8)
 
 
 def fspecial_gaussian(size: int = KERNEL_SIZE, sigma: float = KERNEL_SIGMA) -> np.ndarray:
@@ -88,31 +112,60 @@ def wfb(fg: np.ndarray, gt: np.ndarray, beta2: float = 1.0) -> float:
     r0, r1, c0, c1 = crop_box(fg, gt)
     fg = fg[r0:r1, c0:c1]
     gt = gt[r0:r1, c0:c1]
-    h, w = gt.shape
 
-    e = np.abs(fg - gt)
-    # Nearest GT pixel of every pixel (itself on GT), as one flat index into the crop.
-    iy, ix = ndimage.distance_transform_edt(~gt, return_distances=False, return_indices=True)
-    nearest = iy * w + ix
-    et = e.ravel()[nearest.ravel()].reshape(h, w)  # Et = E on GT, E[IDXT] outside
+    e = fg.copy()
+    np.subtract(1.0, fg, out=e, where=gt)  # E = |FG - GT|
+    ry, rx = np.nonzero((~gt) & (fg > 0.0))  # false-positive pixels: the only ones with Ew > 0 outside GT
+    # OpenCV's float32 distances give exact squared distances while those stay below 2^22
+    exact_f32 = gt.shape[0] ** 2 + gt.shape[1] ** 2 < 2**22
+    nearest = _nearest_opencv if exact_f32 and np.count_nonzero(gt) > LARGE_GT else _nearest_scipy
+    et, dst_fp = nearest(e, gt, ry, rx)
     ea = cv2.sepFilter2D(et, cv2.CV_64F, _G, _G, borderType=cv2.BORDER_CONSTANT)
 
-    e_gt = e[gt]
-    ew_gt = np.minimum(e_gt, ea[gt])  # MIN_E_EA on GT (B = 1 there)
+    n_gt = float(np.count_nonzero(gt))
+    sum_ew_gt = float(np.sum(np.minimum(e, ea), where=gt))  # MIN_E_EA on GT (B = 1 there)
+    fpw = float(np.sum(e[ry, rx] * (2.0 - np.exp(B_DECAY * dst_fp))))
 
-    fp = (~gt) & (fg > 0.0)
-    if fp.any():
-        ry, rx = np.nonzero(fp)
-        dy = (ry - iy[ry, rx]).astype(np.float64)
-        dx = (rx - ix[ry, rx]).astype(np.float64)
-        dst = np.sqrt(dy * dy + dx * dx)
-        fpw = float(np.sum(e[ry, rx] * (2.0 - np.exp(B_DECAY * dst))))
-    else:
-        fpw = 0.0
-
-    n_gt = float(e_gt.size)
-    sum_ew_gt = float(ew_gt.sum())
     tpw = n_gt - sum_ew_gt
     recall = 1.0 - sum_ew_gt / n_gt
     precision = tpw / (EPS + tpw + fpw)
     return float((1.0 + beta2) * recall * precision / (EPS + recall + beta2 * precision))
+
+
+def _nearest_scipy(e: np.ndarray, gt: np.ndarray, ry: np.ndarray, rx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Et, Dst at the pixels ry, rx) from scipy's feature transform."""
+    h, w = gt.shape
+    iy, ix = ndimage.distance_transform_edt(~gt, return_distances=False, return_indices=True)
+    et = e.ravel()[(iy * w + ix).ravel()].reshape(h, w)  # Et = E on GT (own index), E[IDXT] outside
+    dy = (ry - iy[ry, rx]).astype(np.float64)
+    dx = (rx - ix[ry, rx]).astype(np.float64)
+    return et, np.sqrt(dy * dy + dx * dx)
+
+
+def _nearest_opencv(e: np.ndarray, gt: np.ndarray, ry: np.ndarray, rx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Et where EA reads it, Dst at ry, rx) from OpenCV's exact distance transform; same values as scipy.
+
+    Et is E on GT and E at the nearest GT pixel within HALF px of GT; elsewhere it is never read on GT.
+    """
+    d = cv2.distanceTransform((~gt).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    g8 = gt.view(np.uint8)
+    by, bx = np.nonzero(cv2.dilate(g8, _BOX, borderType=cv2.BORDER_CONSTANT, borderValue=0) > g8)
+    d2 = np.rint(np.square(d[by, bx], dtype=np.float64)).astype(np.int64)
+    r = _REACH
+    gt_pad = np.pad(gt, r)
+    et = e.copy()  # right on GT; band pixels are overwritten below; the rest is never read on GT
+    for k, offsets in _OFFSETS.items():
+        idx = np.flatnonzero(d2 == k)
+        if idx.size == 0:
+            continue
+        yy, xx = by[idx], bx[idx]
+        value = np.empty(idx.size)
+        found = np.zeros(idx.size, bool)
+        for dx, dy in offsets:  # (column, row) order: the first GT pixel found is scipy's choice
+            hit = gt_pad[yy + (r + dy), xx + (r + dx)] & ~found
+            value[hit] = e[yy[hit] + dy, xx[hit] + dx]  # a GT pixel: inside the crop
+            found |= hit
+        if not found.all():  # cannot happen for an exact distance transform; never guess
+            raise RuntimeError("no GT pixel at the distance OpenCV reported")
+        et[by[idx], bx[idx]] = value
+    return et, np.sqrt(np.rint(np.square(d[ry, rx], dtype=np.float64)))

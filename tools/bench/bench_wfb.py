@@ -104,24 +104,30 @@ def full_frame_cases(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def timed(fn, data) -> tuple[list[float], float]:
-    t = time.perf_counter()
+def timed(fn, data) -> tuple[list[float], float, float]:
+    """Values, then wall and CPU ms per pair (CPU time is the steadier one on a shared machine)."""
+    t, c = time.perf_counter(), time.process_time()
     vals = [fn(fg, gt) for fg, gt in data]
-    return vals, (time.perf_counter() - t) / len(data) * 1e3
+    n = len(data)
+    return vals, (time.perf_counter() - t) / n * 1e3, (time.process_time() - c) / n * 1e3
 
 
 def side_by_side(name: str, data: list[tuple[np.ndarray, np.ndarray]], repeats: int = 3) -> None:
-    best_fast = best_port = float("inf")
+    best = {"fast": [float("inf")] * 2, "port": [float("inf")] * 2}
     for _ in range(repeats):  # alternate, keep the best of each: the same machine state for both
-        fast, t_fast = timed(wfb, data)
-        port, t_port = timed(wfb_scipy_port, data)
-        best_fast, best_port = min(best_fast, t_fast), min(best_port, t_port)
+        fast, *t_fast = timed(wfb, data)
+        port, *t_port = timed(wfb_scipy_port, data)
+        best["fast"] = [min(x, y) for x, y in zip(best["fast"], t_fast, strict=True)]
+        best["port"] = [min(x, y) for x, y in zip(best["port"], t_port, strict=True)]
     diff = max(abs(a - b) for a, b in zip(fast, port, strict=True))
     status = "OK" if diff <= 1e-9 else "MISMATCH"
+    (pw, pc), (fw, fc) = best["port"], best["fast"]
     print(f"{name}: {len(data)} (image, affordance) pairs, 640x480")
-    print(f"  scipy port      {best_port:8.2f} ms per pair")
-    print(f"  tools.score.wfb {best_fast:8.2f} ms per pair")
-    print(f"  speed-up        {best_port / best_fast:8.2f}x   max |diff| {diff:.2e} ({status} at 1e-9)")
+    print(f"  scipy port      {pw:8.2f} ms per pair wall {pc:8.2f} ms CPU")
+    print(f"  tools.score.wfb {fw:8.2f} ms per pair wall {fc:8.2f} ms CPU")
+    print(
+        f"  speed-up        {pw / fw:8.2f}x wall       {pc / fc:8.2f}x CPU   max |diff| {diff:.2e} ({status} at 1e-9)"
+    )
     if diff > 1e-9:
         raise SystemExit(1)
 

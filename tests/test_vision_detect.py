@@ -9,18 +9,14 @@ from stages.detect.base import DETECTORS, Detections, DetectRequest
 from stages.detect.grounding_dino import caption, gdino_boxes, token_spans
 from stages.detect.owlv2 import owlv2_boxes
 from stages.errors import SpecError
-from tests.helpers.tiny_models import build_grounding_dino, build_owlv2
+from tests.helpers.tiny_models import zoo
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny-detect")
-    return {
-        "owlv2": build_owlv2(root),
-        "owlv2-blind": build_owlv2(root, logit_bias=-50.0, name="owlv2-blind"),
-        "gdino": build_grounding_dino(root),
-        "gdino-flat": build_grounding_dino(root, flat=True, name="gdino-flat"),
-    }
+def models():
+    z = zoo()
+    return {"owlv2": z["owlv2"], "owlv2-blind": z["owlv2-blind"], "gdino": z["grounding-dino"],
+            "gdino-flat": z["grounding-dino-flat"]}
 
 
 def _image(h: int, w: int, seed: int = 0) -> np.ndarray:

@@ -19,7 +19,7 @@ from stages.hf import (
     resolve_checkpoint,
 )
 from stages.segment.base import SEGMENTERS, PartRequest
-from tests.helpers.tiny_models import build_clipseg, build_grounding_dino, build_owlv2, build_sam
+from tests.helpers.tiny_models import zoo
 
 
 def test_check_options_types_and_unknown_keys():
@@ -69,10 +69,9 @@ def test_crop_window_and_names():
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny-half")
-    return {"owlv2": build_owlv2(root, logit_bias=50.0, name="owlv2-eager"), "gdino": build_grounding_dino(root),
-            "sam": build_sam(root), "clipseg": build_clipseg(root, logit_bias=50.0)}
+def tiny():
+    z = zoo()
+    return {"owlv2": z["owlv2-eager"], "gdino": z["grounding-dino"], "sam": z["sam"], "clipseg": z["clipseg-all"]}
 
 
 @pytest.mark.parametrize("dtype", ["float16", "bfloat16"])

@@ -20,7 +20,7 @@ from pipeline.run import label
 from schemas.record import RECORD_SCHEMA
 from schemas.rle import decode_mask
 from schemas.status import Status
-from tests.helpers.tiny_models import build_clipseg, build_grounding_dino, build_owlv2, build_sam
+from tests.helpers.tiny_models import zoo
 from tests.helpers.umd_data import make_umd
 
 FINAL = {s.value for s in Status} - {Status.PENDING.value}
@@ -32,13 +32,13 @@ def corpus(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny-pipeline")
+def tiny():
+    z = zoo()
     return {
-        "owlv2": build_owlv2(root, logit_bias=50.0, name="owlv2-eager"),  # every patch detected
-        "sam": build_sam(root),
-        "gdino": build_grounding_dino(root),
-        "clipseg": build_clipseg(root, logit_bias=50.0, name="clipseg-all"),  # mask = the object box
+        "owlv2": z["owlv2-eager"],  # every patch detected
+        "sam": z["sam"],
+        "gdino": z["grounding-dino"],
+        "clipseg": z["clipseg-all"],  # mask = the object box
     }
 
 

@@ -9,21 +9,12 @@ from stages.errors import SpecError
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest
 from stages.segment.clipseg import heatmap_to_mask
 from stages.segment.sam import best_part_box
-from tests.helpers.tiny_models import build_clipseg, build_owlv2, build_sam
+from tests.helpers.tiny_models import zoo
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny-segment")
-    return {
-        "sam": build_sam(root),
-        "owlv2": build_owlv2(root),
-        "owlv2-eager": build_owlv2(root, logit_bias=50.0, name="owlv2-eager"),
-        "owlv2-blind": build_owlv2(root, logit_bias=-50.0, name="owlv2-blind"),
-        "clipseg": build_clipseg(root),
-        "clipseg-all": build_clipseg(root, logit_bias=50.0, name="clipseg-all"),
-        "clipseg-none": build_clipseg(root, logit_bias=-50.0, name="clipseg-none"),
-    }
+def models():
+    return zoo()
 
 
 def _image(h: int, w: int, seed: int = 0) -> np.ndarray:

@@ -252,3 +252,33 @@ BUILDERS = {
 def build_all(out_dir: Path | str, seed: int = 0) -> dict[str, Path]:
     """All four, keyed by backend name."""
     return {name: fn(out_dir, seed=seed) for name, fn in BUILDERS.items()}
+
+
+_ZOO: dict[str, Path] = {}
+
+
+def zoo() -> dict[str, Path]:
+    """Every variant the vision tests use, built once per process into a temp dir removed at exit:
+    owlv2, owlv2-eager (+50), owlv2-blind (-50), grounding-dino, grounding-dino-flat, sam, clipseg,
+    clipseg-all (+50), clipseg-none (-50). Treat the directories as read-only."""
+    if not _ZOO:
+        import atexit
+        import shutil
+        import tempfile
+
+        root = Path(tempfile.mkdtemp(prefix="oval-tiny-models-"))
+        atexit.register(shutil.rmtree, root, True)
+        _ZOO.update(
+            {
+                "owlv2": build_owlv2(root),
+                "owlv2-eager": build_owlv2(root, logit_bias=50.0, name="owlv2-eager"),
+                "owlv2-blind": build_owlv2(root, logit_bias=-50.0, name="owlv2-blind"),
+                "grounding-dino": build_grounding_dino(root),
+                "grounding-dino-flat": build_grounding_dino(root, flat=True, name="grounding-dino-flat"),
+                "sam": build_sam(root),
+                "clipseg": build_clipseg(root),
+                "clipseg-all": build_clipseg(root, logit_bias=50.0, name="clipseg-all"),
+                "clipseg-none": build_clipseg(root, logit_bias=-50.0, name="clipseg-none"),
+            }
+        )
+    return dict(_ZOO)

@@ -94,6 +94,22 @@ def test_owlv2_fast_preprocessing_matches_the_transformers_processor(shape):
         assert diff.max() < 0.15 and diff.mean() < 2e-3  # border: < 0.04 in [0, 1] intensity
 
 
+def test_owlv2_detector_uses_the_fast_path_and_agrees_with_transformers_path(models):
+    spec = f"owlv2:{models['owlv2']}"
+    fast = DETECTORS.create(spec, threshold=0.0, nms_iou=1.0, max_detections=10_000)
+    slow = DETECTORS.create(spec, threshold=0.0, nms_iou=1.0, max_detections=10_000, fast_preprocess=False)
+    fast.setup()
+    slow.setup()
+    assert fast._side == 32 and slow._side is None
+    assert fast.info()["fast_preprocess"] is True
+    import cv2
+
+    req = [DetectRequest(cv2.GaussianBlur(_image(60, 100), (5, 5), 1.5), ["mug", "knife"], {})]
+    a, b = fast.detect(req)[0], slow.detect(req)[0]
+    assert len(a) == len(b) > 0
+    np.testing.assert_allclose(np.sort(a.scores), np.sort(b.scores), atol=0.02)
+
+
 def test_owlv2_batches_mixed_name_lists_and_records_its_checkpoint(models):
     det = DETECTORS.create(f"owlv2:{models['owlv2']}", threshold=0.0, batch_size=2)
     assert det.resources.num_gpus == 0 and det.resources.batch_size == 2

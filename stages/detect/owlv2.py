@@ -98,12 +98,14 @@ class Owlv2Detector(HFBackend):
         self.processor = load_pretrained("detector", Owlv2Processor, self.ckpt, self.opts)
         self.model = load_model("detector", Owlv2ForObjectDetection, self.ckpt, self.opts, device, dtype)
         ip = self.processor.image_processor
-        size = getattr(ip, "size", None) or {}
-        square = isinstance(size, dict) and size.get("height") and size.get("height") == size.get("width")
+        size = getattr(ip, "size", None)  # a transformers SizeDict (or a plain dict in older releases)
+        side = size.get("height") if isinstance(size, dict) else getattr(size, "height", None)
+        width = size.get("width") if isinstance(size, dict) else getattr(size, "width", None)
+        square = bool(side) and side == width
         standard = all(getattr(ip, k, None) for k in ("do_rescale", "do_pad", "do_resize", "do_normalize"))
         standard = standard and abs(float(getattr(ip, "rescale_factor", 0)) - 1 / 255) < 1e-9
         # Anything unusual in the checkpoint's processor config: use transformers' own path.
-        self._side = int(size["height"]) if (self.opts["fast_preprocess"] and square and standard) else None
+        self._side = int(side) if (self.opts["fast_preprocess"] and square and standard) else None
         return self.model
 
     def pixel_values(self, requests: list[DetectRequest]) -> Any:

@@ -65,7 +65,12 @@ def build_stage(name: str, config: RunConfig, out: Path, grounder: Grounder | No
     if name == "ground":
         return GroundStage(grounder, config.grounding.mode)
     if name == "segment":
-        options = {**config.segmenter.options, "run_detector": config.detector.backend}
+        # A segmenter that finds part boxes with the run's detector (sam) inherits its spec and options.
+        options = {
+            **config.segmenter.options,
+            "run_detector": config.detector.backend,
+            "run_detector_options": dict(config.detector.options),
+        }
         segmenter = SEGMENTERS.create(config.segmenter.backend, **options)
         return SegmentStage(
             segmenter,

@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from stages.registry import split_spec
+
 
 class ConfigError(ValueError):
     """A config key or value is wrong; the message names `[section] key`."""
@@ -104,6 +106,12 @@ def _apply(config: RunConfig, data: dict[str, Any], where: str) -> None:
             raise ConfigError(f"{where}: [{section}] must be a table")
         target = getattr(config, section)
         hints = get_type_hints(type(target))
+        new_backend = values.get("backend")
+        if isinstance(new_backend, str) and hasattr(target, "backend"):
+            if split_spec(new_backend)[0] != split_spec(target.backend)[0]:
+                # Options belong to the backend they were written for (e.g. a preset's openai keys are
+                # not the table grounder's): a later layer that changes the backend starts afresh.
+                target.options = {}
         for key, value in values.items():
             if value is None:
                 continue
@@ -136,6 +144,20 @@ def load_config(
     if overrides:
         _apply(config, overrides, "command line")
     return config
+
+
+_SECRET_OPTIONS = ("base_url", "api_key")
+
+
+def redacted(config: RunConfig) -> dict[str, Any]:
+    """The resolved config for run.json: never a base URL or key (they may carry credentials)."""
+    data = config.to_dict()
+    for section in _OPEN_SECTIONS:
+        options = data[section]["options"]
+        for key in _SECRET_OPTIONS:
+            if key in options:
+                options[key] = "<redacted>"
+    return data
 
 
 def grasp_enabled(config: RunConfig) -> bool:

@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from manifests.io import read_manifest
 from pipeline.build import backend_specs, grounder_options, uses_grounder, validate_backends
-from pipeline.config import RunConfig
+from pipeline.config import RunConfig, redacted
 from pipeline.records import finalize, remove_partial_shards, write_shard, written_keys
 from pipeline.summary import git_revision, package_versions, record_stats, write_run_json
 
@@ -112,7 +112,7 @@ def label(
         "records": record_stats(out),
         "grounding_usage": usage,
         "backends": backend_specs(config),
-        "config": config.to_dict(),
+        "config": redacted(config),
         "versions": package_versions(),
         "git_revision": git_revision(),
     }

@@ -248,6 +248,7 @@ def make(arg: str, **options: Any) -> NameSegmenter:
     from stages.errors import SpecError
 
     options.pop("run_detector", None)
+    options.pop("run_detector_options", None)
     if options:
         raise SpecError(f"[segmenter] unknown key {sorted(options)[0]!r} for the names test segmenter")
     known = set()

@@ -61,3 +61,20 @@ def test_bad_stage_batch_size_is_named(tmp_path):
     cfg = load_config(None, {"detector": {"backend": "gt", "batch_size": 0}, "grasp": {"backend": "none"}})
     with pytest.raises(SpecError, match=r"\[detector\] batch_size"):
         validate_backends(cfg, tmp_path / "out")
+
+
+def test_changing_the_backend_drops_the_earlier_backends_options(tmp_path):
+    preset = {"grounding": {"backend": "openai:gpt-4o", "temperature": 0.0, "base_url": "http://127.0.0.1:9"}}
+    cfg = load_config(None, {"grounding": {"backend": "table:builtin"}}, base=preset)
+    assert cfg.grounding.backend == "table:builtin" and cfg.grounding.options == {}
+    kept = load_config(None, {"grounding": {"backend": "openai:gpt-4o-mini"}}, base=preset)
+    assert kept.grounding.options["temperature"] == 0.0  # same backend, other model: options stay
+
+
+def test_run_json_config_never_holds_a_base_url():
+    from pipeline.config import redacted
+
+    cfg = load_config(None, {"grounding": {"backend": "openai:m", "base_url": "http://user:pw@127.0.0.1:9/v1"}})
+    data = redacted(cfg)
+    assert data["grounding"]["options"]["base_url"] == "<redacted>"
+    assert "pw@" not in str(data)

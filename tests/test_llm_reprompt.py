@@ -71,11 +71,18 @@ def test_vlm_only_ablation_sends_nothing_to_the_llm(server, tmp_path):
     assert [r["status"] for r in rows] == [Status.NO_PART.value, Status.NO_PART.value, Status.PENDING.value]
 
 
-def test_an_unreadable_part_answer_becomes_llm_unparsed_for_that_record_only(server, tmp_path):
-    # the ground stage asks both object prompts first, then the segment stage the part prompts
-    server.push(chat("Objects: mug\nReason: r"), chat("Objects: knife\nReason: r"),
-                chat("a handle, I think"), chat("really, a handle"))
-    rows, _, _ = run(server, tmp_path, cases=[(["mug"], "grasp"), (["knife"], "cut")])
+def test_an_unreadable_part_answer_becomes_llm_unparsed_for_that_record_only(tmp_path):
+    # Answers keyed by the question (a batch's prompts go out concurrently): the mug's part prompt gets
+    # two unreadable answers (the first one, then the corrective follow-up), the knife's a good one.
+    good = PaperBrain({("mug", "grasp"): ["handle"], ("knife", "cut"): ["blade"]})
+
+    def brain(body):
+        if "Which part of the mug" in body["messages"][0]["content"]:
+            return chat("really, a handle" if len(body["messages"]) > 1 else "a handle, I think")
+        return good(body)
+
+    with LLMServer(brain) as srv:
+        rows, _, _ = run(srv, tmp_path, cases=[(["mug"], "grasp"), (["knife"], "cut")])
     assert rows[0]["status"] == Status.LLM_UNPARSED.value and "really, a handle" in rows[0]["llm_raw"]
     assert rows[1]["part"] == "blade"
 

@@ -18,6 +18,21 @@ def best_detection(detections: list[dict], labels: list[str]) -> dict | None:
     return None
 
 
+def detected_labels(row: dict) -> list[str]:
+    """The distinct detected labels, best score first: the object list the object prompt names."""
+    dets = sorted(row["detections"] or [], key=lambda d: -d["score"])
+    return list(dict.fromkeys(d["label"] for d in dets))
+
+
+def prefetch(grounder: Grounder | None, calls: list[tuple[str, tuple]]) -> None:
+    """Send a batch's distinct questions together when the grounder can (an LLM grounder sends them
+    concurrently; later calls hit its memo). Failures surface on the later call, per row."""
+    fetch = getattr(grounder, "prefetch", None)
+    if callable(fetch) and calls:
+        fetch(list(dict.fromkeys((m, tuple(tuple(a) if isinstance(a, list) else a for a in args))
+                                 for m, args in calls)))
+
+
 def record_grounding_error(row: dict, exc: GroundingError) -> None:
     row["status"] = exc.status.value
     row["error"] = str(exc)
@@ -44,6 +59,8 @@ class GroundStage(Stage):
         return {"grounding": {**about, "mode": self.mode}}
 
     def process(self, rows: Batch) -> None:
+        if self.mode != "vlm_only":
+            prefetch(self.grounder, [("choose_objects", (r["task"], detected_labels(r))) for r in rows])
         for row in rows:
             try:
                 self._ground(row)
@@ -59,7 +76,7 @@ class GroundStage(Stage):
             self._set_object(row, best, [best["label"]], "vlm_only: no LLM")
             return
         row["grounding_source"] = self.grounder.source
-        labels = list(dict.fromkeys(d["label"] for d in sorted(dets, key=lambda d: -d["score"])))
+        labels = detected_labels(row)
         choice = self.grounder.choose_objects(row["task"], labels)
         row["prompt_keys"] = [*row["prompt_keys"], *choice.prompt_keys]
         best = best_detection(dets, choice.objects)

@@ -13,7 +13,7 @@ from schemas.rle import encode_mask
 from schemas.status import Status
 from stages.base import Batch, Row, Stage
 from stages.ground.base import Grounder, GroundingError, PartChoice
-from stages.ground.stage import MODES, record_grounding_error
+from stages.ground.stage import MODES, prefetch, record_grounding_error
 from stages.io import load_rgb
 from stages.segment.base import PartRequest, Segmenter, clip_to_box
 
@@ -93,6 +93,8 @@ class SegmentStage(Stage):
     def process(self, rows: Batch) -> None:
         images: dict[str, object] = {}
         searches = []
+        if self.mode != "vlm_only":
+            prefetch(self.grounder, [("choose_part", (r["task"], r["object_label"])) for r in rows])
         for row in rows:
             search = _PartSearch(row)
             row["parts_tried"], row["part_reasons"] = list(row["parts_tried"] or []), list(row["part_reasons"] or [])

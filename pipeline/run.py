@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 import uuid
 from datetime import UTC, datetime
@@ -16,10 +17,33 @@ from pipeline.build import backend_specs, grounder_options, uses_grounder, valid
 from pipeline.config import RunConfig, redacted
 from pipeline.records import finalize, remove_partial_shards, write_shard, written_keys
 from pipeline.summary import git_revision, package_versions, record_stats, write_run_json
+from stages.errors import SpecError
 
 
 class RunError(ValueError):
     """A usage error of the run itself (exit code 2)."""
+
+
+_SPEC_ERROR_LINE = re.compile(r"stages\.errors\.SpecError: ([^\n]+)")
+
+
+def usage_error_in(exc: BaseException) -> BaseException | None:
+    """The SpecError (a backend that cannot be built or loaded) behind an exception Ray wraps, if any."""
+    seen: set[int] = set()
+    todo = [exc]
+    while todo:
+        e = todo.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, SpecError):
+            return e
+        # An actor that died in __init__ (a model that cannot load) carries its cause only as text.
+        found = _SPEC_ERROR_LINE.findall(str(getattr(e, "error_msg", "") or ""))
+        if found:
+            return SpecError(found[-1].strip())
+        todo.extend(x for x in (getattr(e, "cause", None), e.__cause__, e.__context__) if isinstance(x, BaseException))
+    return None
 
 
 def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
@@ -89,6 +113,12 @@ def label(
                         write_shard(out, finalize(batch))
                         written += len(batch)
                         bar.update(len(batch))
+    except Exception as exc:
+        cause = usage_error_in(exc)
+        if cause is not None:
+            # e.g. a checkpoint that cannot load inside a Ray actor: one clear line, not Ray's traceback.
+            raise SpecError(str(cause)) from None
+        raise
     finally:
         if actor is not None:
             usage = stop_grounder_actor(actor)

@@ -78,3 +78,18 @@ def test_run_json_config_never_holds_a_base_url():
     data = redacted(cfg)
     assert data["grounding"]["options"]["base_url"] == "<redacted>"
     assert "pw@" not in str(data)
+
+
+def test_a_backend_error_raised_inside_a_ray_actor_is_one_usage_error():
+    from pipeline.run import usage_error_in
+
+    class ActorDied(Exception):  # the shape of ray.exceptions.ActorDiedError: the cause only as text
+        error_msg = ("The actor died because of an error raised in its creation task\nTraceback ...\n"
+                     "stages.errors.SpecError: [detector] cannot load Owlv2Processor from 'x'\n")
+
+    found = usage_error_in(ActorDied())
+    assert isinstance(found, SpecError) and str(found) == "[detector] cannot load Owlv2Processor from 'x'"
+    wrapped = RuntimeError("outer")
+    wrapped.__cause__ = SpecError("[segmenter] bad")
+    assert str(usage_error_in(wrapped)) == "[segmenter] bad"
+    assert usage_error_in(RuntimeError("unrelated")) is None

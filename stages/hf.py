@@ -74,6 +74,17 @@ def check_range(section: str, key: str, value: float, lo: float, hi: float) -> N
         raise SpecError(f"[{section}] {key} = {value!r}: must be in [{lo}, {hi}]")
 
 
+def check_text_detector(opts: dict[str, Any]) -> float:
+    """The options every text-prompted detector shares; returns the threshold."""
+    check_range("detector", "threshold", opts["threshold"], 0.0, 1.0)
+    check_range("detector", "nms_iou", opts["nms_iou"], 0.0, 1.0)
+    if "{}" not in opts["text_template"]:
+        raise SpecError(f"[detector] text_template = {opts['text_template']!r}: must contain {{}}")
+    if opts["max_detections"] < 1:
+        raise SpecError("[detector] max_detections must be >= 1")
+    return float(opts["threshold"])
+
+
 def check_common(section: str, opts: dict[str, Any]) -> None:
     """Validate the COMMON_OPTIONS values (types were checked by check_options)."""
     dev = str(opts["device"])

@@ -16,7 +16,7 @@ import numpy as np
 
 from stages.detect.base import DETECTORS, Detections, DetectRequest
 from stages.errors import SpecError
-from stages.hf import HFBackend, check_range, chunks, name_text, to_pil
+from stages.hf import HFBackend, check_text_detector, chunks, name_text, to_pil
 
 DEFAULT_CHECKPOINT = "IDEA-Research/grounding-dino-base"
 
@@ -86,13 +86,7 @@ class GroundingDinoDetector(HFBackend):
     }
 
     def check(self) -> None:
-        check_range("detector", "threshold", self.opts["threshold"], 0.0, 1.0)
-        check_range("detector", "nms_iou", self.opts["nms_iou"], 0.0, 1.0)
-        if "{}" not in self.opts["text_template"]:
-            raise SpecError(f"[detector] text_template = {self.opts['text_template']!r}: must contain {{}}")
-        if self.opts["max_detections"] < 1:
-            raise SpecError("[detector] max_detections must be >= 1")
-        self.threshold = float(self.opts["threshold"])
+        self.threshold = check_text_detector(self.opts)
 
     def _load(self, device: str, dtype: str) -> Any:
         from transformers import GroundingDinoForObjectDetection, GroundingDinoProcessor

@@ -14,8 +14,7 @@ import cv2
 import numpy as np
 
 from stages.detect.base import DETECTORS, Detections, DetectRequest
-from stages.errors import SpecError
-from stages.hf import HFBackend, check_image, check_range, chunks, name_text, to_pil
+from stages.hf import HFBackend, check_image, check_text_detector, chunks, name_text, to_pil
 
 DEFAULT_CHECKPOINT = "google/owlv2-base-patch16-ensemble"
 
@@ -82,13 +81,7 @@ class Owlv2Detector(HFBackend):
     }
 
     def check(self) -> None:
-        check_range("detector", "threshold", self.opts["threshold"], 0.0, 1.0)
-        check_range("detector", "nms_iou", self.opts["nms_iou"], 0.0, 1.0)
-        if "{}" not in self.opts["text_template"]:
-            raise SpecError(f"[detector] text_template = {self.opts['text_template']!r}: must contain {{}}")
-        if self.opts["max_detections"] < 1:
-            raise SpecError("[detector] max_detections must be >= 1")
-        self.threshold = float(self.opts["threshold"])
+        self.threshold = check_text_detector(self.opts)
 
     def _load(self, device: str, dtype: str) -> Any:
         from transformers import Owlv2ForObjectDetection, Owlv2Processor

@@ -8,10 +8,10 @@ DEMO_OUT ?= demo-out
 
 .PHONY: install system-deps test lint demo bench clean
 
-# Debian packages: libusb for `import open3d`, chromium (+driver) for the report's browser test.
+# Debian packages: libusb, libGL and libEGL for `import open3d`; chromium for the report's browser test.
 system-deps:
 	@need=""; \
-	for p in libusb-1.0-0 chromium chromium-driver; do \
+	for p in libusb-1.0-0 libgl1 libegl1 chromium; do \
 	  dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; \
 	done; \
 	if [ -n "$$need" ]; then \

@@ -107,6 +107,8 @@ def validate(table: pa.Table, path: Path | str) -> pa.Table:
             raise ManifestError(f"{path}: row {row} ({item_id}): empty rgb_path")
         if not tasks:
             raise ManifestError(f"{path}: row {row} ({item_id}): no tasks")
+        if len(set(tasks)) != len(tasks):
+            raise ManifestError(f"{path}: row {row} ({item_id}): a task is listed twice in {tasks}")
     dupes = [i for i, c in Counter(ids).items() if c > 1]
     if dupes:
         first = dupes[0]
@@ -142,7 +144,8 @@ def _resolve_paths(table: pa.Table, base: Path) -> pa.Table:
     for col in ("rgb_path", "depth_path", "label_path"):
         values = table.column(col).to_pylist()
         resolved = [None if v is None else str((base / v) if not Path(v).is_absolute() else Path(v)) for v in values]
-        table = table.set_column(table.schema.get_field_index(col), col, pa.array(resolved, pa.string()))
+        field = MANIFEST_SCHEMA.field(col)
+        table = table.set_column(table.schema.get_field_index(col), field, pa.array(resolved, field.type))
     return table
 
 

@@ -22,6 +22,11 @@ PROMPT_STORE_DIR = "prompt-store"
 _SECTION_OF = {"detect": "detector", "ground": "grounding", "segment": "segmenter", "grasp": "grasp"}
 
 
+def section_of(config: RunConfig, stage: str) -> Any:
+    """The config section of a stage ("segment" -> [segmenter])."""
+    return getattr(config, _SECTION_OF[stage])
+
+
 def stage_names(config: RunConfig) -> list[str]:
     names = ["detect", "ground", "segment"]
     return [*names, "grasp"] if grasp_enabled(config) else names
@@ -94,7 +99,7 @@ def validate_backends(config: RunConfig, out: Path) -> dict[str, Any]:
     grounder = build_grounder(config, out)
     for name in stage_names(config):
         res = build_stage(name, config, out, grounder).resources
-        size = getattr(config, _SECTION_OF[name]).options.get("batch_size")
+        size = section_of(config, name).options.get("batch_size")
         if size is not None:
             if not isinstance(size, int) or isinstance(size, bool) or size < 1:
                 raise SpecError(f"[{_SECTION_OF[name]}] batch_size: expected a positive integer, got {size!r}")

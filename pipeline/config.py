@@ -160,5 +160,30 @@ def redacted(config: RunConfig) -> dict[str, Any]:
     return data
 
 
+def _absolute_arg(spec: str, cwd: Path) -> str:
+    """`name:rel/path[,rel/path]` -> absolute paths for the parts that exist relative to `cwd`."""
+    name, sep, arg = spec.partition(":")
+    if not sep or not arg:
+        return spec
+    parts = [str((cwd / a).resolve()) if a and not Path(a).is_absolute() and (cwd / a).exists() else a
+             for a in arg.split(",")]
+    return f"{name}:{','.join(parts)}"
+
+
+def with_absolute_paths(config: RunConfig, cwd: Path | None = None) -> RunConfig:
+    """Ray actors do not run in the driver's working directory (on a cluster, not even on its machine):
+    paths in backend specs (local checkpoints, grounding tables) and the prompt store are made absolute."""
+    cwd = Path.cwd() if cwd is None else cwd
+    for section in (config.detector, config.segmenter, config.grounding, config.grasp):
+        section.backend = _absolute_arg(section.backend, cwd)
+    store = config.grounding.options.get("store")
+    if isinstance(store, str) and store and store != "none" and not Path(store).is_absolute():
+        config.grounding.options["store"] = str((cwd / store).resolve())
+    part_detector = config.segmenter.options.get("part_detector")
+    if isinstance(part_detector, str):
+        config.segmenter.options["part_detector"] = _absolute_arg(part_detector, cwd)
+    return config
+
+
 def grasp_enabled(config: RunConfig) -> bool:
     return config.grasp.backend.strip().lower() not in _GRASP_OFF

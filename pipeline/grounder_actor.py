@@ -12,6 +12,7 @@ import os
 from typing import Any
 
 import ray
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from cache.coalesce import Coalescer
 from schemas.status import Status
@@ -80,7 +81,9 @@ class GrounderActor:
 def start_grounder_actor(run_name: str, spec: str, options: dict[str, Any]) -> Any:
     """The run's grounder actor (created, or joined when it exists); waits until the grounder is built,
     so a bad spec or option fails here, in the driver."""
-    handle = GrounderActor.options(name=actor_name(run_name), get_if_exists=True).remote(
+    # On the driver's node: the prompt store is a local SQLite folder (never on NFS), next to OUT.
+    here = NodeAffinitySchedulingStrategy(node_id=ray.get_runtime_context().get_node_id(), soft=False)
+    handle = GrounderActor.options(name=actor_name(run_name), get_if_exists=True, scheduling_strategy=here).remote(
         spec, options, _driver_env(options)
     )
     ray.get(handle.describe.remote())

@@ -10,7 +10,7 @@ import pyarrow as pa
 import ray
 
 from pipeline.actors import named_actor_class
-from pipeline.build import build_stage, stage_names
+from pipeline.build import build_stage, section_of, stage_names
 from pipeline.config import RunConfig
 from stages.base import Resources
 from stages.ground.base import Grounder
@@ -21,11 +21,14 @@ def manifest_blocks(items: pa.Table, rows_per_block: int) -> list[pa.Table]:
     return [items.slice(i, rows_per_block) for i in range(0, len(items), rows_per_block)]
 
 
-def stage_groups(names: list[str], resources: dict[str, Resources], fuse: bool) -> list[list[str]]:
-    """Consecutive CPU-only stages form one group (one actor pool) when `fuse`; a GPU stage is alone."""
+def stage_groups(
+    names: list[str], resources: dict[str, Resources], fuse: bool, own_batch: frozenset[str] = frozenset()
+) -> list[list[str]]:
+    """Consecutive CPU-only stages form one group (one actor pool) when `fuse`; a GPU stage is alone, and
+    so is a stage whose config sets its own batch_size (a group runs at its first stage's batch size)."""
     groups: list[list[str]] = []
     for name in names:
-        cpu_only = resources[name].num_gpus == 0
+        cpu_only = resources[name].num_gpus == 0 and name not in own_batch
         if fuse and cpu_only and groups and all(resources[n].num_gpus == 0 for n in groups[-1]):
             groups[-1].append(name)
         else:
@@ -51,7 +54,8 @@ def build_dataset(
 ) -> ray.data.Dataset:
     """`grounder` (a proxy to the run's grounder actor) is shared by every stage that grounds."""
     ds = ray.data.from_arrow(manifest_blocks(items, config.run.batch_size))
-    for group in stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages):
+    own_batch = frozenset(n for n in stage_names(config) if "batch_size" in section_of(config, n).options)
+    for group in stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages, own_batch):
         res = group_resources(group, resources)
         ds = ds.map_batches(
             named_actor_class(group),

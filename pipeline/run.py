@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import copy
+import fcntl
+import json
 import re
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -14,9 +19,10 @@ from tqdm import tqdm
 
 from manifests.io import read_manifest
 from pipeline.build import backend_specs, grounder_options, uses_grounder, validate_backends
-from pipeline.config import RunConfig, redacted
+from pipeline.config import RunConfig, redacted, with_absolute_paths
 from pipeline.records import finalize, remove_partial_shards, write_shard, written_keys
-from pipeline.summary import git_revision, package_versions, record_stats, write_run_json
+from pipeline.summary import RUN_JSON, git_revision, package_versions, record_stats, write_run_json
+from stages.base import Resources
 from stages.errors import SpecError
 
 
@@ -63,11 +69,40 @@ def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
     return table.set_column(idx, "tasks", pa.array(tasks, type=table.schema.field("tasks").type))
 
 
+LOCK_FILE = ".lock"
+
+
 def check_out_dir(out: Path, resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise RunError(f"output {out} exists and is not a directory")
-    if out.exists() and any(out.iterdir()) and not resume:
+    if out.exists() and any(p.name != LOCK_FILE for p in out.iterdir()) and not resume:
         raise RunError(f"output {out} is not empty: pass --resume to continue that run (it is never overwritten)")
+
+
+def check_same_backends(out: Path, config: RunConfig) -> None:
+    """--resume continues a run; records of other backends would be mixed in silently, so refuse."""
+    previous = Path(out) / RUN_JSON
+    if not previous.is_file():
+        return
+    try:
+        before = json.loads(previous.read_text()).get("backends")
+    except (json.JSONDecodeError, OSError) as exc:
+        raise RunError(f"{previous} cannot be read: {exc}") from exc
+    now = backend_specs(config)
+    if before and before != now:
+        changed = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in now if before.get(k) != now.get(k))
+        raise RunError(f"--resume with other backends than the run in {out} ({changed}): use a new output folder")
+
+
+@contextmanager
+def run_lock(out: Path) -> Iterator[None]:
+    """One run writes an OUT at a time (a second one would delete the first one's temp shards)."""
+    with open(Path(out) / LOCK_FILE, "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunError(f"another `oval label` is writing to {out}") from None
+        yield
 
 
 def label(
@@ -78,13 +113,29 @@ def label(
     progress: bool | None = None,
 ) -> dict[str, Any]:
     """Label every (item, task) of the manifest that has no record in OUT yet. Returns the summary."""
-    out = Path(out)
+    out = Path(out).resolve()
+    config = with_absolute_paths(copy.deepcopy(config))
     check_out_dir(out, resume)
     items = read_manifest(manifest_path)
     if config.run.limit:
         items = items.slice(0, config.run.limit)
     resources = validate_backends(config, out)
+    if resume:
+        check_same_backends(out, config)
     out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):
+        return _label(manifest_path, out, config, resume, progress, items, resources)
+
+
+def _label(
+    manifest_path: str | Path,
+    out: Path,
+    config: RunConfig,
+    resume: bool,
+    progress: bool | None,
+    items: pa.Table,
+    resources: dict[str, Resources],
+) -> dict[str, Any]:
     remove_partial_shards(out)
     todo = remaining_items(items, written_keys(out) if resume else set())
     n_records = sum(len(t) for t in todo.column("tasks").to_pylist())
@@ -101,10 +152,10 @@ def label(
     show = config.run.progress if progress is None else progress
     # One grounder per run, in front of the prompt store: every worker asks it through a proxy.
     actor = None
-    if uses_grounder(config) and len(todo):
-        actor = start_grounder_actor(uuid.uuid4().hex[:12], config.grounding.backend, grounder_options(config, out))
     usage: dict[str, Any] = {}
     try:
+        if uses_grounder(config) and len(todo):
+            actor = start_grounder_actor(uuid.uuid4().hex[:12], config.grounding.backend, grounder_options(config, out))
         with tqdm(total=n_records, desc="labelling", unit="rec", disable=not show, dynamic_ncols=True) as bar:
             if len(todo):
                 grounder = RemoteGrounder(actor) if actor is not None else None

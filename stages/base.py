@@ -6,6 +6,7 @@ that are still `pending`; a row that fails gets its status and error and the bat
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 import traceback
@@ -87,15 +88,24 @@ class Stage:
         return batch
 
     def _process_isolated(self, rows: Batch) -> None:
+        before = copy.deepcopy(rows)  # what each row was before the batch attempt touched it
         try:
             self.process(rows)
             return
         except Exception as exc:  # noqa: BLE001 - a batch failure is narrowed to its rows below
             if len(rows) == 1:
+                _restore(rows[0], before[0])
                 fail(rows[0], exc)
                 return
-        for row in rows:
+        for row, clean in zip(rows, before, strict=True):
+            _restore(row, clean)  # undo what the failed batch attempt wrote (e.g. part names tried)
             try:
                 self.process([row])
             except Exception as exc:  # noqa: BLE001 - one row's failure becomes its record status
+                _restore(row, clean)
                 fail(row, exc)
+
+
+def _restore(row: Row, clean: Row) -> None:
+    row.clear()
+    row.update(copy.deepcopy(clean))

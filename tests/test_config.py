@@ -93,3 +93,17 @@ def test_a_backend_error_raised_inside_a_ray_actor_is_one_usage_error():
     wrapped.__cause__ = SpecError("[segmenter] bad")
     assert str(usage_error_in(wrapped)) == "[segmenter] bad"
     assert usage_error_in(RuntimeError("unrelated")) is None
+
+
+def test_relative_paths_in_specs_become_absolute_for_the_actors(tmp_path):
+    from pipeline.config import with_absolute_paths
+
+    (tmp_path / "t.toml").write_text("")
+    (tmp_path / "ckpt").mkdir()
+    cfg = load_config(None, {"grounding": {"backend": "table:t.toml", "store": "st"},
+                             "detector": {"backend": "owlv2:ckpt"}, "segmenter": {"backend": "sam:org/hub-id"}})
+    cfg = with_absolute_paths(cfg, tmp_path)
+    assert cfg.grounding.backend == f"table:{tmp_path / 't.toml'}"
+    assert cfg.detector.backend == f"owlv2:{tmp_path / 'ckpt'}"
+    assert cfg.segmenter.backend == "sam:org/hub-id"  # a hub id that is no local path stays as it is
+    assert cfg.grounding.options["store"] == str(tmp_path / "st")

@@ -161,3 +161,10 @@ def test_a_relative_root_gives_absolute_paths(umd_root, tmp_path, monkeypatch):
     for row in read_manifest(out).to_pylist():
         assert row["rgb_path"].startswith("/") and (umd_root / row["rel_path"]).is_file()
         assert (tmp_path / "sub").as_posix() not in row["rgb_path"]
+
+
+def test_a_task_listed_twice_is_an_error(tmp_path):
+    path = tmp_path / "m.jsonl"
+    path.write_text('{"item_id": "a", "rgb_path": "x.jpg", "tasks": ["grasp", "grasp"]}\n')
+    with pytest.raises(ManifestError, match=r"row 1 \(a\): a task is listed twice"):
+        read_manifest(path)

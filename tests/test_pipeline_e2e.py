@@ -120,3 +120,22 @@ def test_records_round_trip(labelled):
     table = read_records(out)
     assert by_key(table)  # keys are unique and well-formed
     assert table.schema.equals(RECORD_SCHEMA, check_metadata=False)
+
+
+def test_resume_with_other_backends_is_refused(corpus, labelled):
+    _, manifest = corpus
+    out, _ = labelled
+    other = load_config(None, {**OFFLINE, "grounding": {"backend": "table:builtin", "mode": "vlm_only"}})
+    with pytest.raises(RunError, match=r"--resume with other backends .*grounding"):
+        label(manifest, out, other, resume=True)
+
+
+def test_a_second_run_on_the_same_out_is_refused_while_one_writes(corpus, labelled):
+    import fcntl
+
+    _, manifest = corpus
+    out, _ = labelled
+    with open(out / ".lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(RunError, match="another `oval label` is writing"):
+            label(manifest, out, load_config(None, OFFLINE), resume=True)

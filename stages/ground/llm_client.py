@@ -21,6 +21,8 @@ from typing import Any
 
 import httpx
 
+from stages.errors import SpecError
+
 RETRY_STATUS = frozenset({408, 409, 429})
 
 
@@ -106,7 +108,11 @@ class ChatClient:
         if max_retries < 0:
             raise ValueError("max_retries must be >= 0")
         self._url = base_url.rstrip("/") + "/chat/completions"
-        self._secrets = [s for s in (api_key, base_url.rstrip("/")) if s]
+        api_key = api_key.strip() if api_key else api_key
+        if api_key and any(c.isspace() for c in api_key):
+            raise SpecError("[grounding] the API key contains whitespace; check the environment variable that holds it")
+        # Scrub the key and URL from every message, also in their escaped (repr) forms.
+        self._secrets = [s for v in (api_key, base_url.rstrip("/")) if v for s in {v, repr(v)[1:-1]}]
         headers = {"Content-Type": "application/json"}
         if api_key:
             headers["Authorization"] = f"Bearer {api_key}"

@@ -74,6 +74,10 @@ def check_range(section: str, key: str, value: float, lo: float, hi: float) -> N
         raise SpecError(f"[{section}] {key} = {value!r}: must be in [{lo}, {hi}]")
 
 
+# The options every text-prompted detector has (each backend sets its own text_template).
+TEXT_DETECTOR_OPTIONS: dict[str, Any] = {"threshold": 0.5, "nms_iou": 0.5, "max_detections": 100}
+
+
 def check_text_detector(opts: dict[str, Any]) -> float:
     """The options every text-prompted detector shares; returns the threshold."""
     check_range("detector", "threshold", opts["threshold"], 0.0, 1.0)

@@ -16,7 +16,7 @@ import numpy as np
 
 from stages.detect.base import DETECTORS, Detections, DetectRequest
 from stages.errors import SpecError
-from stages.hf import HFBackend, check_text_detector, chunks, name_text, to_pil
+from stages.hf import TEXT_DETECTOR_OPTIONS, HFBackend, check_text_detector, chunks, name_text, to_pil
 
 DEFAULT_CHECKPOINT = "IDEA-Research/grounding-dino-base"
 
@@ -78,12 +78,7 @@ class GroundingDinoDetector(HFBackend):
     kind = "detector"
     backend = "grounding-dino"
     default_checkpoint = DEFAULT_CHECKPOINT
-    OPTIONS: dict[str, Any] = {
-        "threshold": 0.5,
-        "nms_iou": 0.5,
-        "text_template": "a {}",
-        "max_detections": 100,
-    }
+    OPTIONS: dict[str, Any] = {**TEXT_DETECTOR_OPTIONS, "text_template": "a {}"}
 
     def check(self) -> None:
         self.threshold = check_text_detector(self.opts)

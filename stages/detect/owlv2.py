@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from stages.detect.base import DETECTORS, Detections, DetectRequest
-from stages.hf import HFBackend, check_image, check_text_detector, chunks, name_text, to_pil
+from stages.hf import TEXT_DETECTOR_OPTIONS, HFBackend, check_image, check_text_detector, chunks, name_text, to_pil
 
 DEFAULT_CHECKPOINT = "google/owlv2-base-patch16-ensemble"
 
@@ -73,10 +73,8 @@ class Owlv2Detector(HFBackend):
     backend = "owlv2"
     default_checkpoint = DEFAULT_CHECKPOINT
     OPTIONS: dict[str, Any] = {
-        "threshold": 0.5,
-        "nms_iou": 0.5,
+        **TEXT_DETECTOR_OPTIONS,
         "text_template": "a photo of a {}",
-        "max_detections": 100,
         "fast_preprocess": True,  # OpenCV port of the processor's resize (see owlv2_pixels); False = transformers'
     }
 

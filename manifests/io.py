@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 
 from manifests.errors import ManifestError
 from schemas.manifest import MANIFEST_SCHEMA, REQUIRED_COLUMNS
+from storage.atomic import atomic_write
 
 _LIST_COLUMNS = ("objects", "tasks", "intrinsics")
 
@@ -153,8 +154,4 @@ def write_manifest(table: pa.Table, path: str | Path) -> Path:
     """Validate and write a manifest atomically (Parquet)."""
     p = Path(path)
     table = validate(table, p)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    pq.write_table(table, tmp)
-    tmp.replace(p)
-    return p
+    return atomic_write(p, lambda fh: pq.write_table(table, fh))

@@ -10,15 +10,15 @@ from pipeline.config import RunConfig, grasp_enabled
 from stages.base import Stage
 from stages.detect.base import DETECTORS
 from stages.detect.stage import DetectStage
-from stages.errors import SpecError
 from stages.grasp.base import GRASP_PLANNERS
 from stages.grasp.stage import GraspStage
 from stages.ground.base import GROUNDERS, Grounder
 from stages.ground.stage import GroundStage
 from stages.segment.base import SEGMENTERS
 from stages.segment.stage import SegmentStage
+from storage.errors import SpecError
+from storage.run_folder import RunFolder
 
-PROMPT_STORE_DIR = "prompt-store"
 _SECTION_OF = {"detect": "detector", "ground": "grounding", "segment": "segmenter", "grasp": "grasp"}
 
 
@@ -44,7 +44,7 @@ def backend_specs(config: RunConfig) -> dict[str, str]:
 def grounder_options(config: RunConfig, out: Path) -> dict[str, Any]:
     """The grounding backend's options (`batch_size` is the ground stage's, not the backend's)."""
     options = {k: v for k, v in config.grounding.options.items() if k != "batch_size"}
-    return {**options, "default_store": str(Path(out) / PROMPT_STORE_DIR)}
+    return {**options, "default_store": str(RunFolder(out).prompt_store)}
 
 
 def uses_grounder(config: RunConfig) -> bool:

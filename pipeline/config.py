@@ -12,10 +12,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from stages.registry import split_spec
-
-
-class ConfigError(ValueError):
-    """A config key or value is wrong; the message names `[section] key`."""
+from storage.errors import ConfigError
 
 
 @dataclass

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import fcntl
-import json
 import re
 import time
 import uuid
@@ -20,17 +19,13 @@ from tqdm import tqdm
 from manifests.io import read_manifest
 from pipeline.build import backend_specs, grounder_options, uses_grounder, validate_backends
 from pipeline.config import RunConfig, redacted, with_absolute_paths
-from pipeline.records import finalize, remove_partial_shards, write_shard, written_keys
-from pipeline.summary import RUN_JSON, git_revision, package_versions, record_stats, write_run_json
+from pipeline.records import finalize
+from pipeline.summary import git_revision, package_versions, record_stats
 from stages.base import Resources
-from stages.errors import SpecError
+from storage.errors import RunError, SpecError
+from storage.run_folder import LOCK_FILE, RunFolder, load_run_json, write_run_json, write_shard, written_keys
 
-
-class RunError(ValueError):
-    """A usage error of the run itself (exit code 2)."""
-
-
-_SPEC_ERROR_LINE = re.compile(r"stages\.errors\.SpecError: ([^\n]+)")
+_SPEC_ERROR_LINE = re.compile(r"storage\.errors\.SpecError: ([^\n]+)")
 
 
 def usage_error_in(exc: BaseException) -> BaseException | None:
@@ -69,9 +64,6 @@ def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
     return table.set_column(idx, "tasks", pa.array(tasks, type=table.schema.field("tasks").type))
 
 
-LOCK_FILE = ".lock"
-
-
 def check_out_dir(out: Path, resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise RunError(f"output {out} exists and is not a directory")
@@ -81,13 +73,10 @@ def check_out_dir(out: Path, resume: bool) -> None:
 
 def check_same_backends(out: Path, config: RunConfig) -> None:
     """--resume continues a run; records of other backends would be mixed in silently, so refuse."""
-    previous = Path(out) / RUN_JSON
-    if not previous.is_file():
+    previous = load_run_json(out)
+    if previous is None:
         return
-    try:
-        before = json.loads(previous.read_text()).get("backends")
-    except (json.JSONDecodeError, OSError) as exc:
-        raise RunError(f"{previous} cannot be read: {exc}") from exc
+    before = previous.get("backends")
     now = backend_specs(config)
     if before and before != now:
         changed = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in now if before.get(k) != now.get(k))
@@ -97,7 +86,7 @@ def check_same_backends(out: Path, config: RunConfig) -> None:
 @contextmanager
 def run_lock(out: Path) -> Iterator[None]:
     """One run writes an OUT at a time (a second one would delete the first one's temp shards)."""
-    with open(Path(out) / LOCK_FILE, "w") as fh:
+    with open(RunFolder(out).lock, "w") as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -136,7 +125,7 @@ def _label(
     items: pa.Table,
     resources: dict[str, Resources],
 ) -> dict[str, Any]:
-    remove_partial_shards(out)
+    RunFolder(out).remove_temp_files()
     todo = remaining_items(items, written_keys(out) if resume else set())
     n_records = sum(len(t) for t in todo.column("tasks").to_pylist())
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import platform
 import subprocess
 from collections import Counter
@@ -12,11 +11,10 @@ from typing import Any
 
 import pyarrow.compute as pc
 
-from pipeline.records import read_records
 from schemas.record import STAGES
 from schemas.status import Status
+from storage.run_folder import read_records
 
-RUN_JSON = "run.json"
 _PACKAGES = ("oval-prompt", "ray", "pyarrow", "numpy", "torch", "transformers", "opencv-python-headless", "open3d")
 
 
@@ -48,7 +46,7 @@ def git_revision() -> str | None:
 
 def record_stats(out: Path) -> dict[str, Any]:
     """Counts and per-stage times over every record of the run."""
-    table = read_records(out, ["item_id", "task", "object_label", "status", "stage_ms"])
+    table = read_records(out, ["item_id", "task", "object_label", "status", "stage_ms"], must_exist=False)
     n = len(table)
     stage_ms = table.column("stage_ms").combine_chunks() if n else None
     per_stage = {}
@@ -72,14 +70,6 @@ def record_stats(out: Path) -> dict[str, Any]:
 
 def all_ok(stats: dict[str, Any]) -> bool:
     return set(stats["by_status"]) <= {Status.OK.value}
-
-
-def write_run_json(out: Path, summary: dict[str, Any]) -> Path:
-    path = Path(out) / RUN_JSON
-    tmp = path.with_name(f".{RUN_JSON}.tmp")
-    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
-    tmp.replace(path)
-    return path
 
 
 def format_summary(summary: dict[str, Any]) -> str:

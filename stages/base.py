@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from schemas.status import Status
-from stages.errors import ItemError
+from storage.errors import ItemError
 
 Row = dict[str, Any]
 Batch = list[Row]

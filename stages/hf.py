@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from stages.base import Resources
-from stages.errors import SpecError
+from storage.errors import SpecError
 
 # Options every transformers backend reads, with their defaults. A backend adds its own.
 COMMON_OPTIONS: dict[str, Any] = {

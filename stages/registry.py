@@ -6,7 +6,7 @@ import importlib
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
-from stages.errors import SpecError
+from storage.errors import SpecError
 
 T = TypeVar("T")
 

@@ -245,7 +245,7 @@ def stage_rows(tmp_path: Any, cases: list[tuple[list[str], str]]) -> list[dict[s
 def make(arg: str, **options: Any) -> NameSegmenter:
     """Segmenter plugin for pipeline tests: `tests.llm_server:cup/inner body;knife/blade` (object/part
     pairs it finds; `/grasp` is the bare affordance word of the vlm_only ablation)."""
-    from stages.errors import SpecError
+    from storage.errors import SpecError
 
     options.pop("run_detector", None)
     options.pop("run_detector_options", None)

@@ -15,10 +15,10 @@ from llm_server import LLMServer, PaperBrain
 from pycocotools.coco import COCO
 
 from pipeline.config import load_config
-from pipeline.records import read_records
 from pipeline.run import label
 from schemas.rle import decode_mask
 from schemas.vocab import UMD_CATEGORIES, umd_tasks
+from storage.run_folder import read_records
 from tests.helpers.umd_data import gt_mask, make_umd
 from tools.audit import build_report
 from tools.export.coco import export_coco

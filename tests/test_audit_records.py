@@ -16,7 +16,9 @@ import pytest
 from cache.store import PromptStore, make_request, new_entry
 from schemas.record import new_record, records_table
 from schemas.rle import decode_mask, encode_mask
-from tools.audit.data import RunError, load_records, load_run_json
+from storage.errors import RunError
+from storage.run_folder import load_run_json
+from storage.run_folder import read_records as load_records
 from tools.audit.sample import sample_indices
 
 H, W = 120, 160

@@ -17,8 +17,8 @@ from typer.testing import CliRunner
 
 from schemas.record import records_table
 from schemas.rle import decode_mask, encode_mask
+from storage.run_folder import read_records as load_records
 from tools.audit import build_report, overlay, page
-from tools.audit.data import load_records
 from tools.audit.sample import record_key
 from tools.audit.summary import summarize
 from tools.cli import app

@@ -10,7 +10,7 @@ import pytest
 from scipy.io import savemat
 
 from manifests.io import read_manifest
-from pipeline.records import read_records
+from storage.run_folder import read_records
 from tests.helpers.umd_data import make_umd, run_oval
 
 ARGS = ["--detector", "gt", "--segmenter", "gt", "--grounding", "table:builtin", "--grasp", "none", "--no-progress"]

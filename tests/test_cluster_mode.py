@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.records import read_records
+from storage.run_folder import read_records
 from tests.helpers.umd_data import make_umd, run_oval
 
 ARGS = ["--detector", "gt", "--segmenter", "gt", "--grounding", "table:builtin", "--grasp", "none", "--no-progress"]

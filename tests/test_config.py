@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.build import validate_backends
 from pipeline.config import ConfigError, load_config
-from stages.errors import SpecError
+from storage.errors import SpecError
 
 
 def _write(tmp_path, text):
@@ -85,7 +85,7 @@ def test_a_backend_error_raised_inside_a_ray_actor_is_one_usage_error():
 
     class ActorDied(Exception):  # the shape of ray.exceptions.ActorDiedError: the cause only as text
         error_msg = ("The actor died because of an error raised in its creation task\nTraceback ...\n"
-                     "stages.errors.SpecError: [detector] cannot load Owlv2Processor from 'x'\n")
+                     "storage.errors.SpecError: [detector] cannot load Owlv2Processor from 'x'\n")
 
     found = usage_error_in(ActorDied())
     assert isinstance(found, SpecError) and str(found) == "[detector] cannot load Owlv2Processor from 'x'"

@@ -9,9 +9,9 @@ import pyarrow as pa
 import pytest
 
 from schemas.record import GRASP_STRUCT, new_record, records_table
-from stages.errors import SpecError
 from stages.grasp.base import GRASP_PLANNERS, GraspRequest
 from stages.grasp.table_plane import CAMERA_DOWN
+from storage.errors import SpecError
 
 W, H = 640, 480
 F = 570.3

@@ -13,9 +13,9 @@ from llm_server import LLMServer, PaperBrain, Reply, chat
 
 from cache.store import PromptStore
 from schemas.status import Status
-from stages.errors import SpecError
 from stages.ground import prompts
 from stages.ground.base import GROUNDERS, GroundingError
+from storage.errors import SpecError
 
 TABLE = {
     ("knife", "cut"): ["blade", "edge"],

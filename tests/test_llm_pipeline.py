@@ -11,11 +11,11 @@ from llm_server import LLMServer, PaperBrain
 
 from manifests.io import write_manifest
 from pipeline.config import load_config
-from pipeline.records import read_records
 from pipeline.run import label
 from schemas.manifest import MANIFEST_SCHEMA
 from schemas.vocab import UMD_AFFORDANCES, UMD_CATEGORIES
 from stages.ground.table import load_table
+from storage.run_folder import read_records
 
 TASKS = list(UMD_AFFORDANCES.values())  # 7
 OBJECTS = sorted(UMD_CATEGORIES)  # 17

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from llm_server import LLMServer, chat
 
-from stages.errors import SpecError
 from stages.ground.llm_client import ChatClient
+from storage.errors import SpecError
 
 
 def test_a_key_with_a_trailing_newline_is_stripped_and_sent_clean():

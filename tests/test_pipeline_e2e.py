@@ -11,10 +11,10 @@ import pytest
 
 from manifests.io import read_manifest
 from pipeline.config import load_config
-from pipeline.records import read_records
 from pipeline.run import RunError, label
 from schemas.record import RECORD_SCHEMA
 from schemas.rle import decode_mask
+from storage.run_folder import read_records
 from tests.helpers.umd_data import by_key, gt_mask, make_umd
 
 OFFLINE = {"detector": {"backend": "gt"}, "segmenter": {"backend": "gt"}, "grounding": {"backend": "table:builtin"},

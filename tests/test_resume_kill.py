@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_config
-from pipeline.records import read_records
 from pipeline.run import label
 from schemas.rle import decode_mask
+from storage.run_folder import read_records
 from tests.helpers.umd_data import OVAL, ROOT, make_umd, run_oval
 
 ARGS = ["--detector", "gt", "--segmenter", "gt", "--grounding", "table:builtin", "--grasp", "none",

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from schemas.record import RLE_STRUCT
 from schemas.rle import decode_mask, encode_mask
 from schemas.vocab import UMD_AFFORDANCE_IDS
-from stages.io import load_label
+from storage.datafiles import load_label
 from tools.cli import app
 
 runner = CliRunner()

@@ -15,7 +15,7 @@ from scipy.io import loadmat
 from typer.testing import CliRunner
 
 from schemas.vocab import UMD_CATEGORIES, UMD_INTRINSICS, UMD_SIZE
-from stages.io import load_depth, load_label, load_rgb
+from storage.datafiles import load_depth, load_label, load_rgb
 from tools.synth.camera import camera_dirs, look_at, umd_camera
 from tools.synth.render import Light, Table, render
 from tools.synth.shapes import build_tool

@@ -8,7 +8,7 @@ import pytest
 from stages.detect.base import DETECTORS, Detections, DetectRequest
 from stages.detect.grounding_dino import caption, gdino_boxes, token_spans
 from stages.detect.owlv2 import owlv2_boxes
-from stages.errors import SpecError
+from storage.errors import SpecError
 from tests.helpers.tiny_models import zoo
 
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from stages.detect.base import DETECTORS, DetectRequest
-from stages.errors import SpecError
 from stages.hf import (
     check_options,
     checkpoint_info,
@@ -19,6 +18,7 @@ from stages.hf import (
     resolve_checkpoint,
 )
 from stages.segment.base import SEGMENTERS, PartRequest
+from storage.errors import SpecError
 from tests.helpers.tiny_models import zoo
 
 

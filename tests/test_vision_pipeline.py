@@ -15,11 +15,11 @@ import pytest
 
 from manifests.io import read_manifest
 from pipeline.config import load_config
-from pipeline.records import read_records
 from pipeline.run import label
 from schemas.record import RECORD_SCHEMA
 from schemas.rle import decode_mask
 from schemas.status import Status
+from storage.run_folder import read_records
 from tests.helpers.tiny_models import zoo
 from tests.helpers.umd_data import make_umd
 

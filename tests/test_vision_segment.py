@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.errors import SpecError
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest
 from stages.segment.clipseg import heatmap_to_mask
 from stages.segment.sam import best_part_box
+from storage.errors import SpecError
 from tests.helpers.tiny_models import zoo
 
 

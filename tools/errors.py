@@ -8,10 +8,9 @@ from contextlib import contextmanager
 import typer
 
 from manifests.errors import ManifestError
-from pipeline.config import ConfigError
-from stages.errors import SpecError
+from storage.errors import ConfigError, RunError, SpecError
 
-USAGE_ERRORS: tuple[type[BaseException], ...] = (ManifestError, ConfigError, SpecError, FileNotFoundError)
+USAGE_ERRORS: tuple[type[BaseException], ...] = (ManifestError, ConfigError, SpecError, RunError, FileNotFoundError)
 
 
 @contextmanager

@@ -8,8 +8,9 @@ from typing import Annotated, Any
 import typer
 
 from pipeline.config import load_config
-from pipeline.run import RunError, label
+from pipeline.run import label
 from pipeline.summary import all_ok, format_summary
+from storage.errors import RunError
 from tools.errors import usage_errors
 
 

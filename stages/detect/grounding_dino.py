@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from stages.detect.base import DETECTORS, Detections, DetectRequest
-from stages.errors import SpecError
 from stages.hf import TEXT_DETECTOR_OPTIONS, HFBackend, check_text_detector, chunks, name_text, to_pil
+from storage.errors import SpecError
 
 DEFAULT_CHECKPOINT = "IDEA-Research/grounding-dino-base"
 

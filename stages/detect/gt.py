@@ -8,8 +8,8 @@ import numpy as np
 
 from stages.base import Resources
 from stages.detect.base import DETECTORS, Detections, DetectRequest
-from stages.errors import SpecError
-from stages.io import load_label
+from storage.datafiles import load_label
+from storage.errors import SpecError
 
 
 class GroundTruthDetector:

@@ -8,8 +8,8 @@ from schemas.record import new_record
 from schemas.status import Status
 from stages.base import Batch, Row, Stage, fail
 from stages.detect.base import Detector, DetectRequest
-from stages.errors import InputError, ItemError
-from stages.io import check_depth, load_label, load_rgb
+from storage.datafiles import check_depth, load_label, load_rgb
+from storage.errors import InputError, ItemError
 
 
 def check_inputs(item: Row, shape: tuple[int, int]) -> None:

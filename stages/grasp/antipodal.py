@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 
 from stages.base import Resources
-from stages.errors import SpecError
 from stages.grasp.base import GRASP_PLANNERS, GraspRequest, GraspResult
 from stages.grasp.candidates import DepthView, NoGrasp, antipodal_pairs, edge_pixels, make_view
 from stages.grasp.closing import close_jaws
@@ -24,6 +23,7 @@ from stages.grasp.options import AntipodalOptions, parse_options
 from stages.grasp.pose import backproject_px, grasp_rows
 from stages.grasp.scoring import centrality, combine, friction_score, nms
 from stages.grasp.table_plane import CAMERA_DOWN, WorldFrame, fit_table_plane, part_on_plane
+from storage.errors import SpecError
 
 _PLANE_CACHE_SIZE = 8
 

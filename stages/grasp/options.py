@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from stages.errors import SpecError
+from storage.errors import SpecError
 
 
 @dataclass(frozen=True)

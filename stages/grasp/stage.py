@@ -6,7 +6,7 @@ from schemas.rle import decode_mask
 from schemas.status import Status
 from stages.base import Batch, Stage
 from stages.grasp.base import GraspPlanner, GraspRequest
-from stages.io import load_depth
+from storage.datafiles import load_depth
 
 DEFAULT_GRASP_TASKS = ("grasp", "wrap-grasp", "hold", "pick_up", "lift", "carry")
 

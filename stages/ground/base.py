@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from schemas.status import Status
-from stages.errors import ItemError
 from stages.registry import Registry
+from storage.errors import ItemError
 
 
 @dataclass

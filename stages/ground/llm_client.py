@@ -21,7 +21,7 @@ from typing import Any
 
 import httpx
 
-from stages.errors import SpecError
+from storage.errors import SpecError
 
 RETRY_STATUS = frozenset({408, 409, 429})
 

@@ -14,11 +14,11 @@ from typing import Any
 from cache.coalesce import Coalescer
 from cache.store import PromptStore, make_request, new_entry, request_key
 from schemas.status import Status
-from stages.errors import SpecError
 from stages.ground import prompts
 from stages.ground.base import GROUNDERS, GroundingError, ObjectChoice, PartChoice
 from stages.ground.llm_client import ChatClient, LLMError
 from stages.ground.prompts import Answer, Kind, ParseError
+from storage.errors import SpecError
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
 

@@ -12,8 +12,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from stages.errors import SpecError
 from stages.ground.base import GROUNDERS, ObjectChoice, PartChoice
+from storage.errors import SpecError
 
 BUILTIN = "builtin"
 _ENTRY_KEYS = {"object", "task", "parts", "reason", "can_do"}

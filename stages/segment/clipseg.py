@@ -14,9 +14,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from stages.errors import SpecError
 from stages.hf import HFBackend, check_range, chunks, crop_window, to_pil
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box, part_phrase
+from storage.errors import SpecError
 
 DEFAULT_CHECKPOINT = "CIDAS/clipseg-rd64-refined"
 

@@ -6,9 +6,9 @@ from typing import Any
 
 from schemas.vocab import UMD_AFFORDANCE_IDS
 from stages.base import Resources
-from stages.errors import InputError, SpecError
-from stages.io import load_label
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box
+from storage.datafiles import load_label
+from storage.errors import InputError, SpecError
 
 
 class GroundTruthSegmenter:

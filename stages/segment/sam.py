@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 
 from stages.detect.base import DETECTORS, Detector, DetectRequest
-from stages.errors import SpecError
 from stages.hf import HFBackend, check_range, chunks, crop_window, name_text, to_pil
 from stages.registry import split_spec
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box
+from storage.errors import SpecError
 
 DEFAULT_CHECKPOINT = "facebook/sam-vit-base"
 

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from stages.errors import SpecError
 from stages.hf import HFBackend, check_range, chunks, to_pil
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box, part_phrase
+from storage.errors import SpecError
 
 DEFAULT_CHECKPOINT = "facebook/sam3"
 

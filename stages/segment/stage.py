@@ -14,8 +14,8 @@ from schemas.status import Status
 from stages.base import Batch, Row, Stage
 from stages.ground.base import Grounder, GroundingError, PartChoice
 from stages.ground.stage import MODES, prefetch, record_grounding_error
-from stages.io import load_rgb
 from stages.segment.base import PartRequest, Segmenter, clip_to_box
+from storage.datafiles import load_rgb
 
 
 @dataclass

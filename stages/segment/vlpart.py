@@ -19,10 +19,10 @@ import numpy as np
 
 from stages.base import Resources
 from stages.detect.base import DETECTORS, Detections, DetectRequest
-from stages.errors import SpecError
 from stages.hf import check_options, check_range
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest
 from stages.segment.sam3 import pick_instance
+from storage.errors import SpecError
 
 INSTALL_HINT = (
     "vlpart needs detectron2 and VLPart, which are not on PyPI: "

@@ -13,7 +13,7 @@ import pyarrow as pa
 from manifests.io import write_manifest
 from manifests.umd import build_umd_manifest
 from schemas.vocab import UMD_AFFORDANCE_IDS
-from stages.io import load_label
+from storage.datafiles import load_label
 from tools.synth.umd import synth_umd
 
 ROOT = Path(__file__).resolve().parents[2]

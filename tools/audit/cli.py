@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from tools.audit.data import RunError
+from storage.errors import RunError
 from tools.audit.report import DEFAULT_SAMPLE, build_report
 
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from schemas.vocab import UMD_AFFORDANCE_IDS
-from stages.io import load_label
+from storage.datafiles import load_label
 
 
 def gt_mask(rec: dict[str, Any], shape: tuple[int, int] | None) -> np.ndarray | None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import os
 import shutil
 from collections import Counter
 from collections.abc import Sequence
@@ -17,10 +16,11 @@ from tqdm import tqdm
 
 from schemas.rle import decode_mask
 from schemas.status import Status
-from stages.errors import InputError
-from stages.io import load_rgb
+from storage.atomic import atomic_write_text
+from storage.datafiles import load_rgb
+from storage.errors import InputError
+from storage.run_folder import load_run_json, read_records
 from tools.audit import overlay
-from tools.audit.data import load_records, load_run_json
 from tools.audit.gt import gt_mask, iou
 from tools.audit.page import Card, View, page_html
 from tools.audit.prompts import PromptLookup, entry_view, store_path
@@ -171,7 +171,7 @@ def build_report(
     `with_gt`, a record whose manifest row has ground truth gets its outline and the mask's IoU.
     """
     out_dir, report_dir = Path(out_dir), Path(report_dir)
-    table = load_records(out_dir)
+    table = read_records(out_dir)
     run_json = load_run_json(out_dir)
     idx = select(table, sample, statuses, tasks)
     rows = table.take(pa.array(idx, pa.int64())).to_pylist() if idx else []
@@ -190,11 +190,7 @@ def build_report(
     )
     for asset in ("report.css", "report.js"):
         shutil.copyfile(ASSETS / asset, report_dir / asset)
-    index = report_dir / "index.html"
-    tmp = index.with_suffix(".html.tmp")
-    tmp.write_text(html, encoding="utf-8")
-    os.replace(tmp, index)
-    return index
+    return atomic_write_text(report_dir / "index.html", html)
 
 
 def _header(

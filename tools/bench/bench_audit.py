@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from schemas.record import new_record, records_table  # noqa: E402
 from schemas.rle import encode_mask  # noqa: E402
+from storage.run_folder import read_records  # noqa: E402
 from tools.audit import build_report  # noqa: E402
-from tools.audit.data import load_records  # noqa: E402
 from tools.audit.summary import summarize  # noqa: E402
 from tools.export.coco import export_coco  # noqa: E402
 
@@ -107,7 +107,7 @@ def main() -> None:
         for name in runs:
             out = root / name
             res[name] = {
-                "summary (all records)": _time(lambda out=out: summarize(load_records(out))),
+                "summary (all records)": _time(lambda out=out: summarize(read_records(out))),
                 f"report --sample {args.sample}": _time(
                     lambda out=out, name=name: build_report(
                         out, root / f"rep-{name}", args.sample, progress=False

@@ -177,12 +177,12 @@ def corpus(frames: int, workers: int, chunk: int = 200) -> None:
 
 
 def label_read_ms(n: int = 200) -> float:
-    """ms to read one 640x480 label.mat (MATLAB-style compressed) through stages.io.load_label."""
+    """ms to read one 640x480 label.mat (MATLAB-style compressed) through storage.datafiles.load_label."""
     import tempfile
 
     from scipy.io import savemat
 
-    from stages.io import load_label
+    from storage.datafiles import load_label
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frame_label.mat"

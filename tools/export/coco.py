@@ -21,7 +21,9 @@ import typer
 from pycocotools import mask as mask_utils
 from tqdm import tqdm
 
-from tools.audit.data import RunError, load_records
+from storage.atomic import atomic_write_text
+from storage.errors import RunError
+from storage.run_folder import read_records
 
 COLUMNS = [
     "item_id",
@@ -184,12 +186,8 @@ def export_coco(
     image_root: Path | None = None,
 ) -> dict:
     """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict."""
-    data = coco_dataset(load_records(Path(out_dir), COLUMNS), categories, progress, image_root)
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(out_path.name + ".tmp")
-    tmp.write_text(json.dumps(data), encoding="utf-8")
-    os.replace(tmp, out_path)
+    data = coco_dataset(read_records(Path(out_dir), COLUMNS), categories, progress, image_root)
+    atomic_write_text(Path(out_path), json.dumps(data))
     return data
 
 

@@ -21,8 +21,9 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from tools.audit.data import RunError
-from tools.export.graspnet import grasp_records, save_atomic, unique_stems, write_index
+from storage.atomic import atomic_write
+from storage.errors import RunError
+from tools.export.graspnet import grasp_records, unique_stems, write_index
 
 FRANKA_GRIPPER_DEPTH = 0.1034  # Contact-GraspNet's distance from the gripper frame to the baseline (m)
 
@@ -59,7 +60,7 @@ def export_contact_graspnet(
     entries = []
     for r, stem in unique_stems(grasp_records(out_dir)):
         arrays = contact_graspnet_arrays(r["grasps"], gripper_depth)
-        save_atomic(dest / f"{stem}.npz", lambda fh, arrays=arrays: np.savez(fh, **arrays))
+        atomic_write(dest / f"{stem}.npz", lambda fh, arrays=arrays: np.savez(fh, **arrays))
         entries.append(
             {
                 "item_id": r["item_id"],

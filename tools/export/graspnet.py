@@ -14,7 +14,6 @@ object, number of grasps, grasp frame and world_from_camera.
 from __future__ import annotations
 
 import json
-import os
 import re
 from collections.abc import Iterator
 from enum import StrEnum
@@ -24,7 +23,9 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from tools.audit.data import RunError, load_records
+from storage.atomic import atomic_write
+from storage.errors import RunError
+from storage.run_folder import read_records
 
 COLUMNS = ["item_id", "task", "status", "object_label", "grasps", "grasp_frame", "world_from_camera"]
 MU_GRID = np.round(np.arange(1, 11) / 10.0, 1)
@@ -51,7 +52,7 @@ def friction_score(min_friction: np.ndarray) -> np.ndarray:
 
 def grasp_records(out_dir: Path) -> list[dict[str, Any]]:
     """Records that carry grasps, sorted by (item_id, task); duplicates of a key are an error."""
-    rows = load_records(Path(out_dir), COLUMNS).to_pylist()
+    rows = read_records(Path(out_dir), COLUMNS).to_pylist()
     rows = sorted((r for r in rows if r["grasps"]), key=lambda r: (r["item_id"], r["task"]))
     for a, b in zip(rows, rows[1:], strict=False):
         if (a["item_id"], a["task"]) == (b["item_id"], b["task"]):
@@ -87,18 +88,9 @@ def graspnet_array(
     return out
 
 
-def save_atomic(path: Path, write) -> None:
-    """Write via a temp file and rename, so that a file on disk is always whole."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        write(fh)
-    os.replace(tmp, path)
-
-
 def write_index(dest: Path, entries: list[dict[str, Any]]) -> None:
     text = "".join(json.dumps(e) + "\n" for e in entries)
-    save_atomic(dest / "index.jsonl", lambda fh: fh.write(text.encode("utf-8")))
+    atomic_write(dest / "index.jsonl", lambda fh: fh.write(text.encode("utf-8")))
 
 
 def export_graspnet(out_dir: Path, dest: Path, score: ScoreMode | str = "score") -> dict[str, Any]:
@@ -111,7 +103,7 @@ def export_graspnet(out_dir: Path, dest: Path, score: ScoreMode | str = "score")
     for r, stem in unique_stems(rows):
         oid = object_id.get(r["object_label"], -1)
         arr = graspnet_array(r["grasps"], oid, score)
-        save_atomic(dest / f"{stem}.npy", lambda fh, arr=arr: np.save(fh, arr))
+        atomic_write(dest / f"{stem}.npy", lambda fh, arr=arr: np.save(fh, arr))
         entries.append(
             {
                 "item_id": r["item_id"],
@@ -125,7 +117,7 @@ def export_graspnet(out_dir: Path, dest: Path, score: ScoreMode | str = "score")
             }
         )
     objects_json = json.dumps({name: i for name, i in object_id.items()}, indent=1)
-    save_atomic(dest / "objects.json", lambda fh: fh.write(objects_json.encode("utf-8")))
+    atomic_write(dest / "objects.json", lambda fh: fh.write(objects_json.encode("utf-8")))
     write_index(dest, entries)
     return {"files": len(entries), "grasps": sum(e["num_grasps"] for e in entries), "objects": len(objects)}
 

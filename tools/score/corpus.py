@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from stages.errors import InputError
-from stages.io import load_label
+from storage.datafiles import load_label
+from storage.errors import InputError
 from tools.score import saliency, umd
 from tools.score.inputs import Target, Unit, load_prediction
 

@@ -21,9 +21,10 @@ from typing import Any
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from schemas.rle import decode_mask
+from storage import run_folder
+from storage.errors import RunError
 
 RECORD_COLUMNS = ("item_id", "task", "label_path", "mask", "status", "split", "object_label", "source")
 
@@ -62,22 +63,12 @@ class Inputs:
 
 
 def read_records(out_dir: Path) -> pa.Table:
-    """The records of a run: OUT/records/*.parquet (the columns scoring needs)."""
-    # ".tmp-*" files are shards a killed run left half-written: never records
-    files = sorted(f for f in (Path(out_dir) / "records").glob("*.parquet") if not f.name.startswith("."))
-    if not files:
-        raise ScoreInputError(f"no records found: {Path(out_dir) / 'records'}/*.parquet does not exist")
-    tables = []
-    for f in files:
-        try:
-            t = pq.read_table(f)
-        except Exception as exc:  # noqa: BLE001 - pyarrow raises several types for a broken file
-            raise ScoreInputError(f"records file {f} cannot be read: {exc}") from exc
-        missing = [c for c in ("item_id", "task", "label_path", "mask", "status") if c not in t.column_names]
-        if missing:
-            raise ScoreInputError(f"records file {f} lacks column(s) {', '.join(missing)}")
-        tables.append(t.select([c for c in RECORD_COLUMNS if c in t.column_names]))
-    return pa.concat_tables(tables, promote_options="default")
+    """The records of a run (the columns scoring needs)."""
+    try:
+        return run_folder.read_records(out_dir, list(RECORD_COLUMNS),
+                                       required=("item_id", "task", "label_path", "mask", "status"))
+    except RunError as exc:
+        raise ScoreInputError(f"no records found: {exc}" if "record shard" not in str(exc) else str(exc)) from exc
 
 
 def image_id(item_id: str, task: str) -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import struct
 import zlib
 from pathlib import Path
@@ -11,6 +10,7 @@ import cv2
 import numpy as np
 
 from schemas.vocab import UMD_AFFORDANCES
+from storage.atomic import atomic_write_bytes
 
 _MAT_HEADER = b"MATLAB 5.0 MAT-file, written by oval synth umd".ljust(116, b" ")
 JPEG_QUALITY = 95
@@ -60,12 +60,6 @@ def rank_from_label(label: np.ndarray) -> np.ndarray:
     return (label[:, :, None] == ids[None, None, :]).astype(np.uint8)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _encode(ext: str, img: np.ndarray, params: list[int] | None = None) -> bytes:
     ok, buf = cv2.imencode(ext, img, params or [])
     if not ok:
@@ -86,13 +80,13 @@ def write_frame(paths: dict[str, Path], rgb: np.ndarray, depth_mm: np.ndarray, l
         raise TypeError(f"write_frame wants uint8/uint16/uint8, got {rgb.dtype}/{depth_mm.dtype}/{label.dtype}")
     paths["rgb"].parent.mkdir(parents=True, exist_ok=True)
     jpg = _encode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    _atomic_write(paths["rgb"], jpg)
-    _atomic_write(paths["depth"], _encode(".png", depth_mm))
-    _atomic_write(paths["label"], mat_bytes({"gt_label": label}))
-    _atomic_write(paths["label_rank"], mat_bytes({"gt_label": rank_from_label(label)}))
+    atomic_write_bytes(paths["rgb"], jpg)
+    atomic_write_bytes(paths["depth"], _encode(".png", depth_mm))
+    atomic_write_bytes(paths["label"], mat_bytes({"gt_label": label}))
+    atomic_write_bytes(paths["label_rank"], mat_bytes({"gt_label": rank_from_label(label)}))
 
 
 def write_split(path: Path, entries: list[tuple[str, int]]) -> None:
     """Lines `<1|2> <tool_dir>` (1 = train, 2 = test), sorted by tool dir."""
     lines = [f"{split} {tool_dir}\n" for tool_dir, split in sorted(entries)]
-    _atomic_write(path, "".join(lines).encode())
+    atomic_write_bytes(path, "".join(lines).encode())

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from schemas.vocab import UMD_AFFORDANCES
-from stages.errors import InputError
+from storage.errors import InputError
 
 _UMD_IDS = np.array([0, *UMD_AFFORDANCES], dtype=np.int64)
 

@@ -1,4 +1,4 @@
-"""Errors a stage raises for one item; the stage turns them into a record status."""
+"""Errors shared by every floor. A usage error exits 2; an item error becomes a record's status."""
 
 from __future__ import annotations
 
@@ -24,3 +24,11 @@ class InputError(ItemError):
 
 class SpecError(ValueError):
     """A backend spec string or a backend option is wrong (a usage error: exit code 2)."""
+
+
+class RunError(ValueError):
+    """A run folder is missing, unusable or holds an unreadable file; the message names it (exit code 2)."""
+
+
+class ConfigError(ValueError):
+    """A config key or value is wrong; the message names `[section] key` (exit code 2)."""

@@ -44,6 +44,14 @@ AGD20K_SEEN = (
     "look_out open pack peel pick_up pour push ride sip sit_on stick stir swing take_photo talk_on text_on "
     "throw type_on wash write"
 ).split()
+# The 50 AGD20K object folder names, as the LOCATE / Cross-View-AG loaders list them.
+AGD20K_OBJECTS = (
+    "apple axe badminton_racket banana baseball baseball_bat basketball bed bench bicycle binoculars book "
+    "bottle bowl broccoli camera carrot cell_phone chair couch cup discus drum fork frisbee golf_clubs hammer "
+    "hot_dog javelin keyboard knife laptop microwave motorcycle orange oven pen punching_bag refrigerator "
+    "rugby_ball scissors skateboard skis snowboard soccer_ball suitcase surfboard tennis_racket toothbrush "
+    "wine_glass"
+).split()
 _UNSEEN_DROPPED = set("beat boxing brush_with drag lift look_out pack stir talk_on text_on write".split())
 AGD20K_UNSEEN = tuple(a for a in AGD20K_SEEN if a not in _UNSEEN_DROPPED)
 

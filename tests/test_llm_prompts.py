@@ -53,8 +53,11 @@ def test_parse_objects(text, expected):
 
 
 def test_parse_objects_keeps_the_reason_and_prefers_the_longer_name():
+    # "coffee mug" names one object: the shorter "mug" inside it is not a second candidate (as "cutting
+    # board" must not add "board").
     ans = parse_objects("Objects: coffee mug\nReason: it holds coffee\nand tea", ["mug", "coffee mug"])
-    assert ans.names == ["coffee mug", "mug"]
+    assert ans.names == ["coffee mug"]
+    assert parse_objects("Objects: the coffee mug and the mug", ["mug", "coffee mug"]).names == ["coffee mug", "mug"]
     assert ans.reason == "it holds coffee\nand tea"
 
 

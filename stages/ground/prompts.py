@@ -17,6 +17,8 @@ import re
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from stages.ground.names import lookup, name_key, readable
+
 TEMPLATE_VERSION = "oval-prompt/1"
 
 Kind = Literal["objects", "part", "alternatives"]
@@ -38,24 +40,24 @@ class Answer:
 
 def task_words(task: str) -> str:
     """Dataset affordance ids as words: AGD20K `cut_with` -> "cut with"; UMD `wrap-grasp` stays."""
-    return " ".join(task.replace("_", " ").split())
+    return readable(task)
 
 
 def canonical_names(names: list[str]) -> list[str]:
-    """Stripped, de-duplicated (case-insensitive), sorted: the order a prompt lists names in."""
-    seen: dict[str, str] = {}
-    for n in names:
-        n = " ".join(str(n).split())
-        if n and n.lower() not in seen:
-            seen[n.lower()] = n
-    return sorted(seen.values(), key=str.lower)
+    """The given names (exactly as given), one per `name_key`, sorted by their readable form: the order a
+    prompt lists names in. Answers are mapped back to these names."""
+    return sorted(lookup(n for n in names if name_key(n)).values(), key=lambda n: readable(n).lower())
+
+
+def _listed(names: list[str]) -> str:
+    return ", ".join(readable(n) for n in canonical_names(names))
 
 
 def object_prompt(task: str, objects: list[str]) -> str:
     """The paper's object prompt, verbatim apart from the filled-in task and objects."""
     return (
         f"Your task is to {task_words(task)}. Which of these objects can do this task: "
-        f"{', '.join(canonical_names(objects))}\n"
+        f"{_listed(objects)}\n"
         "Answer like the following:\n\nObjects:\nReason:"
     )
 
@@ -64,18 +66,18 @@ def part_prompt(task: str, object_name: str) -> str:
     """The part prompt, of the object prompt's structure."""
     return (
         f"Your task is to {task_words(task)}. "
-        f"Which part of the {object_name} can do this task?\n"
+        f"Which part of the {readable(object_name)} can do this task?\n"
         "Answer like the following:\n\nPart:\nReason:"
     )
 
 
 def alternatives_prompt(task: str, object_name: str, tried: list[str]) -> str:
     """The re-prompt: other names for the part, when segmentation found none of the names tried."""
-    names = ", ".join(canonical_names(tried))
+    obj = readable(object_name)
     return (
         f"Your task is to {task_words(task)}. "
-        f"No part of the {object_name} could be found under these names: {names}. "
-        f"What other names can the part of the {object_name} that can do this task have? "
+        f"No part of the {obj} could be found under these names: {_listed(tried)}. "
+        f"What other names can the part of the {obj} that can do this task have? "
         "Give names that are not in that list, separated by commas.\n"
         "Answer like the following:\n\nPart:\nReason:"
     )
@@ -160,7 +162,8 @@ def _fields(text: str) -> dict[str, str]:
 
 
 def _clean(s: str) -> str:
-    s = re.sub(r"[*_`\"“”]", "", s)
+    s = re.sub(r"[*`\"“”]", "", s)
+    s = s.replace("_", " ")  # markdown emphasis, or a dataset name written as an identifier
     s = re.sub(r"^\s*(?:[-•]|\d+[.)])\s*", "", s)
     return " ".join(s.strip().strip(".;:'’").split())
 
@@ -175,30 +178,49 @@ def _is_none(value: str) -> bool:
     return v in _NONE_WORDS or v.startswith("none ")
 
 
+def _words_regex(words: str) -> str:
+    """Words separated by any run of spaces, underscores or hyphens."""
+    return r"[\s_\-]+".join(re.escape(w) for w in words.split())
+
+
 def _forms(name: str) -> str:
-    """A regex for a name and its plurals ("knife" -> knife, knifes, knives)."""
-    n = re.escape(name.lower())
-    forms = [n + "(?:s|es)?"]
-    if name.endswith("fe"):
-        forms.append(re.escape(name[:-2].lower()) + "ves")
-    elif name.endswith("f"):
-        forms.append(re.escape(name[:-1].lower()) + "ves")
-    elif name.endswith("y"):
-        forms.append(re.escape(name[:-1].lower()) + "ies")
-    return "(?:" + "|".join(forms) + ")"
+    """A regex for a name in readable form and its plurals ("knife" -> knife, knifes, knives)."""
+    low = readable(name).lower().replace("-", " ")
+    head, _, last = low.rpartition(" ")
+    prefix = _words_regex(head) + r"[\s_\-]+" if head else ""
+    forms = [re.escape(last) + "(?:s|es)?"]
+    if last.endswith("fe"):
+        forms.append(re.escape(last[:-2]) + "ves")
+    elif last.endswith("f"):
+        forms.append(re.escape(last[:-1]) + "ves")
+    elif last.endswith("y"):
+        forms.append(re.escape(last[:-1]) + "ies")
+    elif last.endswith("s") and len(last) > 3:
+        forms.append(re.escape(last[:-1]))  # a plural name ("golf_clubs") written in the singular
+    return prefix + "(?:" + "|".join(forms) + ")"
 
 
 def _match_objects(candidates: list[str], objects: list[str]) -> list[str]:
-    """Given objects named by the answer's items, in the answer's order (plurals and articles allowed)."""
+    """Given objects named by the answer's items, in the answer's order, as given (the exact vocabulary
+    names). An item that is a given name in another form (case, underscores, an article, a plural) maps to
+    it; otherwise the names found inside the item count, longest first and never overlapping ("cutting
+    board" is one object, not also "board")."""
+    by_key = lookup(objects)
+    longest_first = sorted(by_key.values(), key=lambda o: -len(name_key(o)))
     found: list[str] = []
     for cand in candidates:
-        c = cand.lower()
-        hits = []
-        for obj in objects:
-            m = re.search(rf"(?<![a-z0-9]){_forms(obj)}(?![a-z0-9])", c)
-            if m:
-                hits.append((m.start(), -len(obj), obj))
-        for _, _, obj in sorted(hits):
+        exact = by_key.get(name_key(cand))
+        if exact is not None:
+            hits = [(0, exact)]
+        else:
+            c, taken, hits = cand.lower(), [], []
+            for obj in longest_first:
+                for m in re.finditer(rf"(?<![a-z0-9]){_forms(obj)}(?![a-z0-9])", c):
+                    if all(m.end() <= a or m.start() >= b for a, b in taken):
+                        taken.append((m.start(), m.end()))
+                        hits.append((m.start(), obj))
+                        break
+        for _, obj in sorted(hits):
             if obj not in found:
                 found.append(obj)
     return found
@@ -207,17 +229,17 @@ def _match_objects(candidates: list[str], objects: list[str]) -> list[str]:
 def _strip_object(name: str, object_name: str) -> str:
     """"the mug's handle", "mug handle", "handle of the mug" -> "handle"."""
     n = _clean(name)
-    o = re.escape(object_name.lower())
+    o = _forms(object_name)  # the object in any written form, singular or plural
     low = n.lower()
     low = re.sub(r"^(?:the|a|an)\s+", "", low)
-    low = re.sub(rf"^{o}(?:'s|’s|s)?\s+", "", low)
+    low = re.sub(rf"^{o}(?:'s|’s|'|’)?\s+", "", low)
     low = re.sub(rf"\s+of\s+(?:the|a|an)\s+{o}$", "", low)
     low = re.sub(r"^(?:the|a|an)\s+", "", low)
     return " ".join(low.split())
 
 
 def _part_names(raw: list[str], object_name: str, exclude: list[str]) -> list[str]:
-    skip = {e.lower() for e in exclude}
+    skip = {name_key(e) for e in exclude}
     out: list[str] = []
     for r in raw:
         name = _strip_object(r, object_name)
@@ -225,7 +247,7 @@ def _part_names(raw: list[str], object_name: str, exclude: list[str]) -> list[st
             continue
         if len(name.split()) > _MAX_PART_WORDS:
             raise ParseError(f"part name {name!r} is not a name (more than {_MAX_PART_WORDS} words)")
-        if name not in skip and name not in out:
+        if name_key(name) not in skip and name_key(name) not in {name_key(o) for o in out}:
             out.append(name)
     return out
 

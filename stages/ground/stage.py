@@ -5,14 +5,16 @@ from __future__ import annotations
 from schemas.status import Status
 from stages.base import Batch, Stage
 from stages.ground.base import Grounder, GroundingError
+from stages.ground.names import lookup, name_key, same_name
 
 MODES = ("full", "no_reprompt", "vlm_only")
 
 
 def best_detection(detections: list[dict], labels: list[str]) -> dict | None:
-    """The highest-scoring detection of the first label (in the grounder's order) that was detected."""
+    """The highest-scoring detection of the first label (in the grounder's order) that was detected; a
+    label matches a detection written in another form (`names.name_key`)."""
     for label in labels:
-        found = [d for d in detections if d["label"] == label]
+        found = [d for d in detections if same_name(d["label"], label)]
         if found:
             return max(found, key=lambda d: d["score"])
     return None
@@ -79,6 +81,8 @@ class GroundStage(Stage):
         labels = detected_labels(row)
         choice = self.grounder.choose_objects(row["task"], labels)
         row["prompt_keys"] = [*row["prompt_keys"], *choice.prompt_keys]
+        as_detected = lookup(labels)  # the grounder's names as the detector wrote them
+        choice.objects = list(dict.fromkeys(as_detected.get(name_key(o), o) for o in choice.objects))
         best = best_detection(dets, choice.objects)
         if best is None:
             row["object_candidates"] = choice.objects

@@ -61,7 +61,8 @@ def test_myers_protocol_scores_the_cropped_box():
     out = umd.score_image({"cut": pred}, gt, "myers")
     g = umd.myers_view(gt)
     rows, cols = np.nonzero(g > 0)
-    box = (slice(rows.min(), rows.max() + 1), slice(cols.min(), cols.max() + 1))
+    # imcrop keeps one more row and column at the bottom and right than the tight box
+    box = (slice(rows.min(), rows.max() + 2), slice(cols.min(), cols.max() + 2))
     expect = wfb_reference(umd.myers_view(pred)[box], g[box] == 2)
     assert out["cut"] == pytest.approx(expect, abs=1e-12)
     assert out["cut"] != pytest.approx(wfb(pred, gt == 2))  # the crop changes the number
@@ -81,3 +82,50 @@ def test_rejects_bad_inputs():
         umd.score_image({"grasp": None}, gt, "matlab")
     with pytest.raises(ValueError, match="GT is 640x480"):
         umd.score_image({"grasp": np.zeros((10, 10))}, gt)
+
+
+def test_imcrop_keeps_one_more_row_and_column_than_the_tight_box():
+    gt = np.zeros((20, 30), np.uint8)
+    gt[3:7, 5:12] = 1  # rows 3..6, cols 5..11 (zero-based)
+    assert umd.get_bbf(gt) == (5.5, 3.5, 7.0, 4.0)  # regionprops [x y w h], 1-based half-pixel corners
+    assert umd.myers_box(gt) == (slice(3, 8), slice(5, 13))  # (h+1) x (w+1) pixels
+
+
+def test_imcrop_is_clipped_at_the_bottom_right_edge():
+    gt = np.zeros((20, 30), np.uint8)
+    gt[15:20, 22:30] = 2  # touches the bottom and right edges
+    assert umd.myers_box(gt) == (slice(15, 20), slice(22, 30))
+    gt2 = np.zeros((20, 30), np.uint8)
+    gt2[0:4, 0:3] = 1  # touches the top-left corner: nothing to clip there, one more at bottom/right
+    assert umd.myers_box(gt2) == (slice(0, 5), slice(0, 4))
+    full = np.ones((20, 30), np.uint8)
+    assert umd.myers_box(full) == (slice(0, 20), slice(0, 30))
+
+
+def test_union_of_regionprops_boxes_spans_every_component():
+    gt = np.zeros((40, 40), np.uint8)
+    gt[2:5, 30:33] = 1
+    gt[20:25, 4:8] = 2
+    assert umd.get_bbf(gt) == (4.5, 2.5, 29.0, 23.0)
+    assert umd.myers_box(gt) == (slice(2, 26), slice(4, 34))
+
+
+def test_imcrop_arithmetic_on_general_rectangles():
+    # imcrop.m's rounding (halves away from zero) on rectangles that are not on half pixels
+    assert umd.imcrop_slices((10, 10), (2.4, 1.5, 3.2, 2.0)) == (slice(1, 4), slice(1, 6))
+    assert umd.matlab_round(2.5) == 3 and umd.matlab_round(3.5) == 4 and umd.matlab_round(-0.5) == -1
+    assert umd.imcrop_slices((10, 10), (11.0, 1.0, 2.0, 2.0)) is None  # wholly outside
+    assert umd.imcrop_slices((10, 10), (-3.0, -3.0, 5.0, 5.0)) == (slice(0, 2), slice(0, 2))
+
+
+def test_myers_score_uses_the_imcrop_box_at_the_border():
+    # the object touches the bottom-right edge of the Myers view: the crop is clipped there
+    gt = np.zeros((480, 640), np.uint8)
+    gt[400:470, 500:590] = 1
+    pred = np.roll(gt == 1, (2, 3), axis=(0, 1)).astype(float)
+    out = umd.score_image({"grasp": pred}, gt, "myers")
+    g = umd.myers_view(gt)
+    rows, cols = np.nonzero(g > 0)
+    assert rows.max() == g.shape[0] - 1 and cols.max() == g.shape[1] - 1
+    box = (slice(rows.min(), g.shape[0]), slice(cols.min(), g.shape[1]))
+    assert out["grasp"] == pytest.approx(wfb_reference(umd.myers_view(pred)[box], g[box] == 1), abs=1e-12)

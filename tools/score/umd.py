@@ -7,8 +7,12 @@ its own.
 
 `myers` (the dataset paper, Myers et al. 2015): crop rows 40..469 and columns 20..589 (MATLAB, 1-based)
 of GT and prediction, resize by 0.5 with nearest neighbour (MATLAB `imresize(x, 0.5, 'nearest')` keeps
-the 2nd, 4th, ... pixel of each axis), crop to the bounding box of `gt > 0`, and score the continuous
-prediction there.
+the 2nd, 4th, ... pixel of each axis), crop as the dataset's script does, and score the continuous
+prediction there. The script's crop is `imcrop(x, getBBF(gt))`: `getBBF` is the union of the
+`regionprops` boxes of `gt > 0`, whose corners lie on half pixels (`[x y w h]` = `[c0 - 0.5, r0 - 0.5,
+c1 - c0 + 1, r1 - r0 + 1]`, 1-based), and `imcrop` keeps rows `round(y) .. round(y + h)` and columns
+`round(x) .. round(x + w)` (MATLAB's round, halves away from zero), clipped to the image: one row and
+one column more at the bottom and right than the tight box, unless the box touches that edge.
 """
 
 from __future__ import annotations
@@ -29,12 +33,53 @@ def myers_view(x: np.ndarray) -> np.ndarray:
 
 
 def object_box(gt: np.ndarray) -> tuple[slice, slice] | None:
-    """Bounding box of `gt > 0` as slices, None for an all-background GT."""
+    """Tight bounding box of `gt > 0` as slices, None for an all-background GT."""
     rows = np.flatnonzero((gt > 0).any(axis=1))
     if rows.size == 0:
         return None
     cols = np.flatnonzero((gt > 0).any(axis=0))
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+
+
+def get_bbf(gt: np.ndarray) -> tuple[float, float, float, float] | None:
+    """The script's `getBBF`: the union of the regionprops boxes of `gt > 0`, MATLAB `[x y w h]`.
+
+    regionprops puts a box's corners on pixel edges: a region over 1-based columns c0..c1 has
+    x = c0 - 0.5 and width c1 - c0 + 1. The union of every component's box is the box of all of them.
+    """
+    tight = object_box(gt)
+    if tight is None:
+        return None
+    rows, cols = tight
+    # zero-based start s is 1-based s + 1, so x = (s + 1) - 0.5
+    return cols.start + 0.5, rows.start + 0.5, float(cols.stop - cols.start), float(rows.stop - rows.start)
+
+
+def matlab_round(v: float) -> int:
+    """MATLAB's round: halves away from zero (Python's round takes halves to even)."""
+    return int(np.sign(v) * np.floor(abs(v) + 0.5))
+
+
+def imcrop_slices(shape: tuple[int, ...], rect: tuple[float, float, float, float]) -> tuple[slice, slice] | None:
+    """The pixels MATLAB's `imcrop(a, [x y w h])` keeps (default spatial referencing), as zero-based slices.
+
+    imcrop.m: r1 = round(y), r2 = round(y + h), c1 = round(x), c2 = round(x + w) (1-based, inclusive);
+    None where the rectangle lies wholly outside the image, else clipped to 1..m and 1..n.
+    """
+    m, n = shape[0], shape[1]
+    x, y, w, h = rect
+    r1, r2 = matlab_round(y), matlab_round(y + h)
+    c1, c2 = matlab_round(x), matlab_round(x + w)
+    if r1 > m or r2 < 1 or c1 > n or c2 < 1:
+        return None
+    r1, r2, c1, c2 = max(r1, 1), min(r2, m), max(c1, 1), min(c2, n)
+    return slice(r1 - 1, r2), slice(c1 - 1, c2)
+
+
+def myers_box(gt_view: np.ndarray) -> tuple[slice, slice] | None:
+    """`imcrop(gt, getBBF(gt))` of the dataset's script, on the cropped and resized GT."""
+    rect = get_bbf(gt_view)
+    return None if rect is None else imcrop_slices(gt_view.shape, rect)
 
 
 def task_id(task: str) -> int:
@@ -57,7 +102,7 @@ def score_image(preds: dict[str, np.ndarray | None], gt: np.ndarray, protocol: s
     g = view(gt)
     box = (slice(None), slice(None))
     if protocol == "myers":
-        found = object_box(g)
+        found = myers_box(g)
         if found is None:
             return {t: None for t in preds}
         box = found

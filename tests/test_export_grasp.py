@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -125,7 +126,8 @@ def test_contact_graspnet_npz_round_trip(run_dir, tmp_path):
         np.testing.assert_allclose(pose[:3, 3], tips - 0.1 * approach, atol=1e-6)
         np.testing.assert_array_equal(pose[3], [0, 0, 0, 1])
         assert s == np.float32(g["score"]) and o == np.float32(g["width"])
-        np.testing.assert_array_equal(c, np.float32(g["contact_points"][:3]))
+        # Contact-GraspNet's contact: width / 2 from the fingertips' centre against x (build_6d_grasp)
+        np.testing.assert_allclose(c, tips - g["width"] / 2 * closing, atol=1e-6)
 
 
 def test_file_names_are_safe_and_distinct():
@@ -153,3 +155,82 @@ def test_duplicate_records_are_an_error(run_dir, tmp_path):
     pq.write_table(records_table(rows[:1]), run / "records" / "shard-1.parquet")
     with pytest.raises(ValueError, match="appears twice"):
         export_graspnet(run, tmp_path / "gn")
+
+
+def build_6d_grasp_transcribed(approach_dirs, base_dirs, contact_pts, thickness, gripper_depth=0.1034):
+    """Contact-GraspNet's build_6d_grasp (numpy branch), transcribed from contact_graspnet.py."""
+    grasps = []
+    for i in range(len(approach_dirs)):
+        grasp = np.eye(4)
+        grasp[:3, 0] = base_dirs[i] / np.linalg.norm(base_dirs[i])
+        grasp[:3, 2] = approach_dirs[i] / np.linalg.norm(approach_dirs[i])
+        grasp_y = np.cross(grasp[:3, 2], grasp[:3, 0])
+        grasp[:3, 1] = grasp_y / np.linalg.norm(grasp_y)
+        # gripper origin = contact + thickness / 2 * base direction - gripper depth * approach
+        grasp[:3, 3] = contact_pts[i] + thickness[i] / 2 * grasp[:3, 0] - gripper_depth * grasp[:3, 2]
+        grasps.append(grasp)
+    return np.array(grasps)
+
+
+def _load_cgn_result(path, key):
+    # Emulates Contact-GraspNet's own reader of its result files. allow_pickle is safe only because this
+    # test wrote the file itself a moment ago; the project's code never loads with allow_pickle=True.
+    return np.load(path, allow_pickle=True)[key].item()
+
+
+@pytest.mark.parametrize("gripper_depth", [0.1034, 0.05])
+def test_contact_pts_follow_build_6d_grasp(run_dir, tmp_path, gripper_depth):
+    run, _ = run_dir
+    dest = tmp_path / "cgn"
+    export_contact_graspnet(run, dest, gripper_depth=gripper_depth)
+    for path in dest.rglob("*.npz"):
+        with np.load(path) as d:
+            poses, contacts, widths = d["pred_grasps_cam"], d["contact_pts"], d["gripper_openings"]
+        rebuilt = build_6d_grasp_transcribed(
+            poses[:, :3, 2].astype(np.float64), poses[:, :3, 0].astype(np.float64),
+            contacts.astype(np.float64), widths.astype(np.float64), gripper_depth,
+        )
+        np.testing.assert_allclose(rebuilt, poses, atol=2e-6)
+
+
+def test_cgn_layout_is_read_the_way_contact_graspnet_reads_it(run_dir, tmp_path):
+    run, rows = run_dir
+    dest = tmp_path / "cgn"
+    export_contact_graspnet(run, dest, layout="cgn", segment_id=3)
+    path = dest / "tools/mug_01/mug_01_00000001__grasp.npz"
+    with pytest.raises(ValueError):  # plain loading refuses the pickled dicts
+        np.load(path)["pred_grasps_cam"]
+    grasps = _load_cgn_result(path, "pred_grasps_cam")
+    scores = _load_cgn_result(path, "scores")
+    contacts = _load_cgn_result(path, "contact_pts")
+    assert set(grasps) == set(scores) == set(contacts) == {3}
+    # visualize_grasps loops over the segment ids and takes each (N, 4, 4) and (N,)
+    for k in grasps:
+        assert grasps[k].shape == (len(rows[0]["grasps"]), 4, 4) and scores[k].shape == (len(rows[0]["grasps"]),)
+    export_contact_graspnet(run, tmp_path / "plain")
+    with np.load(tmp_path / "plain/tools/mug_01/mug_01_00000001__grasp.npz") as d:
+        np.testing.assert_array_equal(d["pred_grasps_cam"], grasps[3])
+        np.testing.assert_array_equal(d["contact_pts"], contacts[3])
+    index = [json.loads(line) for line in (dest / "index.jsonl").read_text().splitlines()]
+    assert {e["layout"] for e in index} == {"cgn"} and {e["segment_id"] for e in index} == {3}
+
+
+def test_cli_cgn_layout(run_dir, tmp_path):
+    run, _ = run_dir
+    args = ["export", "contact-graspnet", str(run), "-o", str(tmp_path / "c"), "--layout", "cgn"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert set(_load_cgn_result(next((tmp_path / "c").rglob("*.npz")), "gripper_openings")) == {1}
+
+
+def test_project_code_never_loads_with_allow_pickle():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    offenders = [
+        str(p.relative_to(root))
+        for d in ("tools", "pipeline", "stages", "storage", "schemas", "manifests", "cache")
+        for p in (root / d).rglob("*.py")
+        if re.search(r"allow_pickle\s*=\s*True", p.read_text(encoding="utf-8"))
+    ]
+    assert offenders == []

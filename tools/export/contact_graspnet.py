@@ -1,31 +1,46 @@
 """Contact-GraspNet predictions of a run: one `.npz` per record with grasps.
 
-Keys (plain arrays, no pickle; `np.load(path)` reads them):
+Keys, in both layouts:
 - `pred_grasps_cam` (N, 4, 4) float32: the grasp in the OpenCV camera frame with Contact-GraspNet's
-  gripper axes: x = closing (base) direction, y = approach x closing, z = approach; the origin lies
+  gripper axes: x = closing ("base") direction, y = approach x closing, z = approach; the origin lies
   `gripper_depth` (default 0.1034 m, the Franka hand) back along the approach from the point between
-  the fingertips, as Contact-GraspNet's `build_6d_grasp` places it;
+  the fingertips;
 - `scores` (N,) float32: the planner's score;
-- `contact_pts` (N, 3) float32: the first contact point (m, camera frame);
+- `contact_pts` (N, 3) float32: the contact point of Contact-GraspNet's `build_6d_grasp`, which places
+  the gripper origin at `contact + width / 2 * x - gripper_depth * z`: so here the contact is the point
+  `width / 2` from the centre of the fingertips towards the first contact, at fingertip depth (the
+  planner's measured surface contacts stay in the records' `contact_points`);
 - `gripper_openings` (N,) float32: the width at the contacts (m).
 
-Contact-GraspNet's own files hold a dict {segment id: array} per key (pickled); these hold the one part
-segment's arrays. File names and index.jsonl as for the GraspNet export (tools/export/graspnet.py).
+Layouts (`--layout`):
+- `plain` (default): plain arrays, no pickle; `np.load(path)` reads them.
+- `cgn`: Contact-GraspNet's own result layout, as its `inference.py` saves it: every key a dict
+  {segment id: array} (one segment, `--segment-id`, default 1), stored as a pickled 0-d object array.
+  Reading it needs numpy's `allow_pickle` turned on in `np.load`, then `[key].item()`; the exporter never
+  reads it back.
+
+File names and index.jsonl as for the GraspNet export (tools/export/graspnet.py).
 """
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import typer
 
-from storage.atomic import atomic_write
+from storage.atomic import atomic_folder, atomic_write
 from storage.errors import RunError
-from tools.export.graspnet import grasp_records, unique_stems, write_index
+from tools.export.graspnet import grasp_records, unique_files, write_index
 
 FRANKA_GRIPPER_DEPTH = 0.1034  # Contact-GraspNet's distance from the gripper frame to the baseline (m)
+
+
+class Layout(StrEnum):
+    PLAIN = "plain"
+    CGN = "cgn"
 
 
 def contact_graspnet_arrays(grasps: list[dict[str, Any]], gripper_depth: float) -> dict[str, np.ndarray]:
@@ -33,6 +48,7 @@ def contact_graspnet_arrays(grasps: list[dict[str, Any]], gripper_depth: float) 
     rot = np.array([g["rotation"] for g in grasps], dtype=np.float64).reshape(n, 3, 3)
     trans = np.array([g["translation"] for g in grasps], dtype=np.float64).reshape(n, 3)
     depth = np.array([g["depth"] for g in grasps], dtype=np.float64)
+    width = np.array([g["width"] for g in grasps], dtype=np.float64)
     approach, closing = rot[:, :, 0], rot[:, :, 1]
     tips = trans + depth[:, None] * approach
     poses = np.zeros((n, 4, 4))
@@ -41,39 +57,61 @@ def contact_graspnet_arrays(grasps: list[dict[str, Any]], gripper_depth: float) 
     poses[:, :3, 2] = approach
     poses[:, :3, 3] = tips - gripper_depth * approach
     poses[:, 3, 3] = 1.0
-    contacts = np.array([g["contact_points"][:3] for g in grasps], dtype=np.float32).reshape(n, 3)
+    # build_6d_grasp: origin = contact + width / 2 * x - gripper_depth * z, solved for the contact
+    contacts = poses[:, :3, 3] - width[:, None] / 2 * closing + gripper_depth * approach
     return {
         "pred_grasps_cam": poses.astype(np.float32),
         "scores": np.array([g["score"] for g in grasps], dtype=np.float32),
-        "contact_pts": contacts,
-        "gripper_openings": np.array([g["width"] for g in grasps], dtype=np.float32),
+        "contact_pts": contacts.astype(np.float32),
+        "gripper_openings": width.astype(np.float32),
     }
 
 
+def cgn_layout(arrays: dict[str, np.ndarray], segment_id: int) -> dict[str, np.ndarray]:
+    """Contact-GraspNet's saved layout: each key a 0-d object array holding {segment id: array}."""
+    out = {}
+    for key, arr in arrays.items():
+        holder = np.empty((), dtype=object)
+        holder[()] = {segment_id: arr}
+        out[key] = holder
+    return out
+
+
 def export_contact_graspnet(
-    out_dir: Path, dest: Path, gripper_depth: float = FRANKA_GRIPPER_DEPTH
+    out_dir: Path,
+    dest: Path,
+    gripper_depth: float = FRANKA_GRIPPER_DEPTH,
+    layout: Layout | str = Layout.PLAIN,
+    segment_id: int = 1,
 ) -> dict[str, Any]:
     """Write the Contact-GraspNet npz files of the run in `out_dir` under `dest`; returns a summary."""
     if not np.isfinite(gripper_depth) or gripper_depth < 0:
         raise RunError(f"--gripper-depth must be a finite number >= 0, got {gripper_depth}")
-    dest = Path(dest)
+    layout = Layout(layout)
+    planned = unique_files(grasp_records(out_dir), ".npz")
     entries = []
-    for r, stem in unique_stems(grasp_records(out_dir)):
-        arrays = contact_graspnet_arrays(r["grasps"], gripper_depth)
-        atomic_write(dest / f"{stem}.npz", lambda fh, arrays=arrays: np.savez(fh, **arrays))
-        entries.append(
-            {
-                "item_id": r["item_id"],
-                "task": r["task"],
-                "file": f"{stem}.npz",
-                "num_grasps": len(r["grasps"]),
-                "object_label": r["object_label"],
-                "grasp_frame": r["grasp_frame"],
-                "world_from_camera": r["world_from_camera"],
-                "gripper_depth": gripper_depth,
-            }
-        )
-    write_index(dest, entries)
+    with atomic_folder(Path(dest)) as tmp:
+        for r, file in planned:
+            arrays = contact_graspnet_arrays(r["grasps"], gripper_depth)
+            if layout is Layout.CGN:
+                arrays = cgn_layout(arrays, segment_id)
+            # savez pickles the object arrays of the cgn layout (writing only; nothing here loads them)
+            atomic_write(tmp / file, lambda fh, arrays=arrays: np.savez(fh, **arrays))
+            entries.append(
+                {
+                    "item_id": r["item_id"],
+                    "task": r["task"],
+                    "file": file,
+                    "num_grasps": len(r["grasps"]),
+                    "object_label": r["object_label"],
+                    "grasp_frame": r["grasp_frame"],
+                    "world_from_camera": r["world_from_camera"],
+                    "gripper_depth": gripper_depth,
+                    "layout": layout.value,
+                    "segment_id": segment_id if layout is Layout.CGN else None,
+                }
+            )
+        write_index(tmp, entries)
     return {"files": len(entries), "grasps": sum(e["num_grasps"] for e in entries)}
 
 
@@ -85,6 +123,15 @@ def contact_graspnet(
     gripper_depth: Annotated[
         float, typer.Option("--gripper-depth", help="Gripper frame to fingertip baseline (m).")
     ] = FRANKA_GRIPPER_DEPTH,
+    layout: Annotated[
+        Layout,
+        typer.Option(
+            "--layout",
+            help="plain: arrays (no pickle); cgn: Contact-GraspNet's dicts {segment id: array} "
+            "(its readers must turn on numpy's allow_pickle).",
+        ),
+    ] = Layout.PLAIN,
+    segment_id: Annotated[int, typer.Option("--segment-id", help="The segment id key of the cgn layout.")] = 1,
 ) -> None:
     """Export a run's grasps as Contact-GraspNet npz files, one per record.
 
@@ -95,9 +142,11 @@ def contact_graspnet(
     Examples:
 
         oval export contact-graspnet runs/umd -o runs/umd/cgn
+
+        oval export contact-graspnet runs/umd -o runs/umd/cgn --layout cgn
     """
     from tools.errors import usage_errors
 
-    with usage_errors(RunError):
-        summary = export_contact_graspnet(out, output, gripper_depth)
+    with usage_errors(RunError, FileExistsError):
+        summary = export_contact_graspnet(out, output, gripper_depth, layout, segment_id)
     typer.echo(f"wrote {summary['files']} files ({summary['grasps']} grasps) to {output}")

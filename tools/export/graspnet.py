@@ -7,15 +7,14 @@ exported records; -1 when a record has none).
 
 Files: DIR/<item_id>__<task>.npy, the item id's `/` kept as folders and any other character outside
 [A-Za-z0-9._-] replaced by `_` (`tools/mug_01/mug_01_00000001` + `grasp` ->
-`tools/mug_01/mug_01_00000001__grasp.npy`). DIR/index.jsonl lists every file with its item id, task,
-object, number of grasps, grasp frame and world_from_camera.
+`tools/mug_01/mug_01_00000001__grasp.npy`); a component over 120 characters is shortened with a hash
+(tools/export/paths.py). DIR/index.jsonl lists every file with its item id, task, object, number of
+grasps, grasp frame and world_from_camera. DIR is written whole or not at all (storage.atomic.atomic_folder).
 """
 
 from __future__ import annotations
 
 import json
-import re
-from collections.abc import Iterator
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -23,13 +22,14 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from storage.atomic import atomic_write
+from storage.atomic import atomic_folder, atomic_write
 from storage.errors import RunError
 from storage.run_folder import read_records
+from tools.export.paths import check_plan, record_path
 
 COLUMNS = ["item_id", "task", "status", "object_label", "grasps", "grasp_frame", "world_from_camera"]
 MU_GRID = np.round(np.arange(1, 11) / 10.0, 1)
-_UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
+OWN_FILES = ("index.jsonl", "objects.json")
 
 
 class ScoreMode(StrEnum):
@@ -38,10 +38,8 @@ class ScoreMode(StrEnum):
 
 
 def safe_stem(item_id: str, task: str) -> str:
-    """The relative file stem of a record: item id folders kept, unsafe characters replaced."""
-    parts = [_UNSAFE.sub("_", p) for p in item_id.split("/")]
-    parts = [p if p not in ("", ".", "..") else "_" for p in parts]
-    return "/".join(parts) + "__" + (_UNSAFE.sub("_", task) or "_")
+    """The relative file stem of a record: item id folders kept, unsafe characters replaced, bounded."""
+    return record_path(item_id, task, "")
 
 
 def friction_score(min_friction: np.ndarray) -> np.ndarray:
@@ -60,16 +58,11 @@ def grasp_records(out_dir: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def unique_stems(rows: list[dict[str, Any]]) -> Iterator[tuple[dict[str, Any], str]]:
-    seen: dict[str, tuple[str, str]] = {}
-    for r in rows:
-        stem = safe_stem(r["item_id"], r["task"])
-        if stem in seen:
-            raise RunError(
-                f"records {seen[stem]} and ({r['item_id']}, {r['task']}) map to the same file name {stem!r}"
-            )
-        seen[stem] = (r["item_id"], r["task"])
-        yield r, stem
+def unique_files(rows: list[dict[str, Any]], ext: str) -> list[tuple[dict[str, Any], str]]:
+    """(record, relative file) for every record, checked as a whole before anything is written."""
+    planned = [(r, record_path(r["item_id"], r["task"], ext)) for r in rows]
+    check_plan(((f, f"record ({r['item_id']}, {r['task']})") for r, f in planned), OWN_FILES)
+    return planned
 
 
 def graspnet_array(
@@ -95,30 +88,31 @@ def write_index(dest: Path, entries: list[dict[str, Any]]) -> None:
 
 def export_graspnet(out_dir: Path, dest: Path, score: ScoreMode | str = "score") -> dict[str, Any]:
     """Write the GraspNet arrays of the run in `out_dir` under `dest`; returns a summary."""
-    dest = Path(dest)
     rows = grasp_records(out_dir)
     objects = sorted({r["object_label"] for r in rows if r["object_label"]})
     object_id = {name: i for i, name in enumerate(objects)}
+    planned = unique_files(rows, ".npy")
     entries = []
-    for r, stem in unique_stems(rows):
-        oid = object_id.get(r["object_label"], -1)
-        arr = graspnet_array(r["grasps"], oid, score)
-        atomic_write(dest / f"{stem}.npy", lambda fh, arr=arr: np.save(fh, arr))
-        entries.append(
-            {
-                "item_id": r["item_id"],
-                "task": r["task"],
-                "file": f"{stem}.npy",
-                "num_grasps": len(arr),
-                "object_label": r["object_label"],
-                "object_id": oid,
-                "grasp_frame": r["grasp_frame"],
-                "world_from_camera": r["world_from_camera"],
-            }
-        )
-    objects_json = json.dumps({name: i for name, i in object_id.items()}, indent=1)
-    atomic_write(dest / "objects.json", lambda fh: fh.write(objects_json.encode("utf-8")))
-    write_index(dest, entries)
+    with atomic_folder(Path(dest)) as tmp:
+        for r, file in planned:
+            oid = object_id.get(r["object_label"], -1)
+            arr = graspnet_array(r["grasps"], oid, score)
+            atomic_write(tmp / file, lambda fh, arr=arr: np.save(fh, arr))
+            entries.append(
+                {
+                    "item_id": r["item_id"],
+                    "task": r["task"],
+                    "file": file,
+                    "num_grasps": len(arr),
+                    "object_label": r["object_label"],
+                    "object_id": oid,
+                    "grasp_frame": r["grasp_frame"],
+                    "world_from_camera": r["world_from_camera"],
+                }
+            )
+        objects_json = json.dumps({name: i for name, i in object_id.items()}, indent=1)
+        atomic_write(tmp / "objects.json", lambda fh: fh.write(objects_json.encode("utf-8")))
+        write_index(tmp, entries)
     return {"files": len(entries), "grasps": sum(e["num_grasps"] for e in entries), "objects": len(objects)}
 
 
@@ -144,6 +138,6 @@ def graspnet(
     """
     from tools.errors import usage_errors
 
-    with usage_errors(RunError):
+    with usage_errors(RunError, FileExistsError):
         summary = export_graspnet(out, output, score)
     typer.echo(f"wrote {summary['files']} files ({summary['grasps']} grasps) to {output}")

@@ -29,7 +29,7 @@ def _load(path: Path) -> COCO:
 def test_coco_masks_decode_to_the_records(tmp_path: Path, mode: str) -> None:
     out, rows = write_run(tmp_path)
     path = tmp_path / "coco.json"
-    export_coco(out, path, mode)
+    export_coco(out, path, mode, absolute_paths=True)
     coco = _load(path)
     with_mask = [r for r in rows if r["mask"] is not None]
     assert len(coco.getAnnIds()) == len(with_mask) > 0
@@ -94,3 +94,138 @@ def test_coco_file_names_relative_to_an_image_root(tmp_path: Path) -> None:
     assert all((tmp_path / n).is_file() for n in names)
     with pytest.raises(ValueError, match="is not under --image-root"):
         export_coco(out, tmp_path / "c.json", image_root=tmp_path / "images" / "elsewhere")
+
+
+def _rewrite(out: Path, rows: list[dict]) -> None:
+    for f in (out / "records").glob("*.parquet"):
+        f.unlink()
+    pq.write_table(records_table(rows), out / "records" / "shard-0.parquet")
+
+
+def test_file_names_default_to_the_manifest_root(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    data = export_coco(out, tmp_path / "c.json")
+    # these test ids do not spell the image paths: the root is the deepest folder holding every image
+    assert data["info"]["image_root"] == str(tmp_path / "images")
+    assert all("/" not in img["file_name"] and img["file_name"].endswith("_rgb.png") for img in data["images"])
+    # ids made the way `oval manifest umd` makes them (path below the root, `_rgb` dropped) give the root
+    root = tmp_path / "umd"
+    for r in rows:
+        stem = r["item_id"]
+        r["rgb_path"] = str(root / f"{stem}_rgb.jpg")
+    _rewrite(out, rows)
+    data = export_coco(out, tmp_path / "c.json")
+    assert data["info"]["image_root"] == str(root)
+    assert {img["file_name"] for img in data["images"]} == {
+        f"{r['item_id']}_rgb.jpg" for r in rows if r["mask"] is not None
+    }
+    data = export_coco(out, tmp_path / "c.json", absolute_paths=True)
+    assert all(img["file_name"].startswith(str(root) + "/") for img in data["images"])
+    with pytest.raises(ValueError, match="not both"):
+        export_coco(out, tmp_path / "c.json", image_root=root, absolute_paths=True)
+
+
+def test_agd20k_ids_with_a_task_suffix_give_the_root(tmp_path: Path) -> None:
+    from tools.export.coco import manifest_root
+
+    rows = [
+        {"item_id": "Seen/testset/egocentric/cut/knife/k_1:cut", "task": "cut",
+         "rgb_path": "/d/AGD20K/Seen/testset/egocentric/cut/knife/k_1.jpg"},
+        {"item_id": "Unseen/testset/egocentric/hold/cup/c_2:hold", "task": "hold",
+         "rgb_path": "/d/AGD20K/Unseen/testset/egocentric/hold/cup/c_2.jpg"},
+    ]
+    assert manifest_root(rows) == Path("/d/AGD20K")
+
+
+def test_category_ids_are_stable_across_runs(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)  # a UMD run with grasp and contain
+    data = export_coco(out, tmp_path / "c.json")
+    assert {c["name"]: c["id"] for c in data["categories"]} == {"grasp": 1, "contain": 4}  # UMD label ids
+    assert data["info"]["category_ids"] == "umd"
+    # a run with only one of the tasks gives it the same id
+    _rewrite(out, [r for r in rows if r["task"] == "contain"])
+    data = export_coco(out, tmp_path / "c2.json")
+    assert [(c["name"], c["id"]) for c in data["categories"]] == [("contain", 4)]
+    assert {a["category_id"] for a in data["annotations"]} == {4}
+
+
+def test_agd20k_runs_use_the_fixed_affordance_order(tmp_path: Path) -> None:
+    from schemas.vocab import AGD20K_SEEN
+
+    out, rows = write_run(tmp_path)
+    for r in rows:
+        r["source"] = "agd20k"
+        r["task"] = "hold" if r["task"] == "grasp" else "pour"
+    _rewrite(out, rows)
+    data = export_coco(out, tmp_path / "c.json")
+    assert {c["name"]: c["id"] for c in data["categories"]} == {
+        "hold": AGD20K_SEEN.index("hold") + 1, "pour": AGD20K_SEEN.index("pour") + 1
+    }
+
+
+def test_other_runs_number_sorted_names_and_a_categories_file_fixes_them(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    for r in rows:
+        r["source"] = "folder"
+    _rewrite(out, rows)
+    first = export_coco(out, tmp_path / "c.json")
+    assert first["info"]["category_ids"] == "sorted"
+    assert {c["name"]: c["id"] for c in first["categories"]} == {"contain": 1, "grasp": 2}
+    # pass the first export back: a later run with other tasks keeps the ids
+    cats = tmp_path / "cats.json"
+    cats.write_text(json.dumps({"categories": [{"id": 7, "name": "grasp"}, {"id": 3, "name": "contain"},
+                                               {"id": 9, "name": "cut"}]}))
+    data = export_coco(out, tmp_path / "c2.json", categories_file=cats)
+    assert [(c["name"], c["id"]) for c in data["categories"]] == [("contain", 3), ("grasp", 7), ("cut", 9)]
+    assert data["info"]["category_ids"] == f"file:{cats}"
+    by_task = {a["task"]: a["category_id"] for a in data["annotations"]}
+    assert by_task == {"grasp": 7, "contain": 3}
+    (tmp_path / "names.json").write_text(json.dumps(["grasp", "contain"]))
+    data = export_coco(out, tmp_path / "c3.json", categories_file=tmp_path / "names.json")
+    assert {c["name"]: c["id"] for c in data["categories"]} == {"grasp": 1, "contain": 2}
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        ('{"grasp": 1}', "no id for 'contain'"),
+        ('{"grasp": 1, "contain": 1}', "id 1 is given to both"),
+        ('{"grasp": 0, "contain": 2}', "integer >= 1"),
+        ('{"grasp": true, "contain": 2}', "integer >= 1"),
+        ('[{"id": 1, "name": 5}]', "non-empty string"),
+        ('"grasp"', "give a COCO file"),
+        ("{not json", "not valid JSON"),
+    ],
+)
+def test_bad_categories_files_are_named(tmp_path: Path, content: str, match: str) -> None:
+    out, _ = write_run(tmp_path)
+    f = tmp_path / "cats.json"
+    f.write_text(content)
+    with pytest.raises(ValueError, match=match):
+        export_coco(out, tmp_path / "c.json", categories_file=f)
+    res = CliRunner().invoke(
+        app, ["export", "coco", str(out), "-o", str(tmp_path / "c.json"), "--categories-file", str(f)]
+    )
+    assert res.exit_code == 2 and res.output.startswith("error: ")
+
+
+def test_split_and_status_filters(tmp_path: Path) -> None:
+    out, rows = write_run(tmp_path)
+    for i, r in enumerate(rows):
+        r["split"] = "test" if i % 3 == 0 else "train"
+    _rewrite(out, rows)
+    data = export_coco(out, tmp_path / "c.json", splits=["test"])
+    keep = {(r["item_id"], r["task"]) for r in rows if r["split"] == "test" and r["mask"] is not None}
+    got = {(data["images"][a["image_id"] - 1]["item_id"], a["task"]) for a in data["annotations"]}
+    assert got == keep and data["info"]["records_left_out_by_filters"] == sum(r["split"] != "test" for r in rows)
+    statuses = {r["status"] for r in rows if r["mask"] is not None}
+    one = sorted(statuses)[0]
+    data = export_coco(out, tmp_path / "c.json", statuses=[one])
+    assert {a["status"] for a in data["annotations"]} == {one}
+    res = CliRunner().invoke(
+        app, ["export", "coco", str(out), "-o", str(tmp_path / "c.json"), "--split", "train", "--split", "test",
+              "--status", one, "--no-progress"]
+    )
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "c.json").read_text())["info"]
+    assert info["splits"] == ["test", "train"] and info["statuses"] == [one]

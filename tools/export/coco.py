@@ -1,8 +1,11 @@
 """COCO export of a run: one image per item, one instance per record with a part mask (RLE + box).
 
-Categories are the tasks (default) or the part names. Masks stay in the records' compressed RLE, so
+Categories are the tasks (default) or the part names, with stable ids (`category_ids`): the same name
+gets the same id in every run. Masks stay in the records' compressed RLE, so
 `pycocotools.coco.COCO(path).annToMask(ann)` gives back exactly the record's mask. Only images with at
-least one instance are listed: a failed record is not a negative label.
+least one instance are listed: a failed record is not a negative label. `file_name` is relative to the
+image root (`manifest_root`: the dataset root the manifest was built from) unless absolute paths are
+asked for. See docs/exports.md.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import typer
 from pycocotools import mask as mask_utils
 from tqdm import tqdm
 
+from schemas.vocab import AGD20K_SEEN, UMD_AFFORDANCE_IDS
 from storage.atomic import atomic_write_text
 from storage.errors import RunError
 from storage.run_folder import read_records
@@ -37,7 +41,12 @@ COLUMNS = [
     "part",
     "mask",
     "mask_score",
+    "source",
+    "split",
 ]
+MAX_CATEGORIES_FILE = 16 * 1024 * 1024  # bytes
+MAX_CATEGORIES = 100_000
+MAX_NAME = 200
 
 
 class CategoryMode(StrEnum):
@@ -92,9 +101,111 @@ def _file_name(rgb_path: str, image_root: Path | None, where: str) -> str:
     if image_root is None:
         return rgb_path
     rel = os.path.relpath(Path(rgb_path).resolve(), Path(image_root).resolve())
-    if rel.startswith(".."):
+    if rel == ".." or rel.startswith("../"):
         raise ValueError(f"{where}: image {rgb_path} is not under --image-root {image_root}")
     return Path(rel).as_posix()
+
+
+def _root_from_id(rgb_path: str, item_id: str, task: str) -> str | None:
+    """The dataset root of one record: rgb_path minus the image's relative path that the item id spells.
+
+    Item ids are the image's path relative to the root without extension (+ `:task`; UMD also drops the
+    `_rgb` of the file name), so the root is what precedes the id in the path, when the id is found there.
+    """
+    stem = item_id[: -len(task) - 1] if item_id.endswith(":" + task) else item_id
+    path = Path(rgb_path).as_posix()
+    no_ext = path[: -len(Path(path).suffix)] if Path(path).suffix else path
+    at = no_ext.rfind("/" + stem)
+    if at < 0 or "/" in no_ext[at + 1 + len(stem) :]:
+        return None
+    return no_ext[:at] or "/"
+
+
+def manifest_root(rows: list[dict[str, Any]]) -> Path | None:
+    """The manifest's root: the dataset root every record's item id was made from, when they all agree
+    (manifests built by `oval manifest umd|agd20k|folder`); else the deepest folder holding every image."""
+    paths = [r for r in rows if r["rgb_path"]]
+    if not paths:
+        return None
+    roots = {_root_from_id(r["rgb_path"], r["item_id"], r["task"]) for r in paths}
+    if len(roots) == 1 and None not in roots:
+        return Path(roots.pop())
+    return Path(os.path.commonpath([str(Path(r["rgb_path"]).parent) for r in paths]))
+
+
+def load_categories_file(path: Path) -> dict[str, int]:
+    """Names -> ids from a JSON file: a COCO file (its `categories`), a list of {id, name}, a list of names
+    (ids 1, 2, ...) or an object {name: id}. Bad content is a ValueError naming the file and the entry."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise ValueError(f"--categories-file {path}: {exc.strerror or exc}") from exc
+    if size > MAX_CATEGORIES_FILE:
+        raise ValueError(f"--categories-file {path}: {size} bytes, more than {MAX_CATEGORIES_FILE}")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--categories-file {path} is not valid JSON: {exc}") from exc
+    if isinstance(data, dict) and "categories" in data:
+        data = data["categories"]
+    if isinstance(data, dict):
+        pairs = list(data.items())
+    elif isinstance(data, list) and all(isinstance(c, str) for c in data):
+        pairs = [(name, i + 1) for i, name in enumerate(data)]
+    elif isinstance(data, list) and all(isinstance(c, dict) for c in data):
+        pairs = [(c.get("name"), c.get("id")) for c in data]
+    else:
+        raise ValueError(
+            f"--categories-file {path}: give a COCO file, a list of {{id, name}}, a list of names or {{name: id}}"
+        )
+    if len(pairs) > MAX_CATEGORIES:
+        raise ValueError(f"--categories-file {path}: {len(pairs)} categories, more than {MAX_CATEGORIES}")
+    out: dict[str, int] = {}
+    used: dict[int, str] = {}
+    for k, (name, cid) in enumerate(pairs):
+        where = f"--categories-file {path}: category {k}"
+        if not isinstance(name, str) or not name.strip() or len(name) > MAX_NAME:
+            raise ValueError(f"{where}: name must be a non-empty string of at most {MAX_NAME} characters")
+        if isinstance(cid, bool) or not isinstance(cid, int) or cid < 1:
+            raise ValueError(f"{where} ({name!r}): id must be an integer >= 1, got {cid!r}")
+        if name in out:
+            raise ValueError(f"{where}: {name!r} is listed twice")
+        if cid in used:
+            raise ValueError(f"{where}: id {cid} is given to both {used[cid]!r} and {name!r}")
+        out[name], used[cid] = cid, name
+    return out
+
+
+def category_ids(
+    names: set[str], mode: CategoryMode, sources: set[str | None], categories_file: Path | None
+) -> tuple[dict[str, int], str]:
+    """Stable ids for the category names, and where they come from.
+
+    A `--categories-file` decides when given (every name must be in it). Otherwise a UMD run's task
+    categories take UMD's label ids (grasp 1 ... wrap-grasp 7), an AGD20K run's take the position in
+    AGD20K's fixed affordance order (+1), and anything else is numbered 1, 2, ... in sorted order (the
+    mapping is written into the file's categories, and can be passed back as --categories-file).
+    """
+    if categories_file is not None:
+        ids = load_categories_file(categories_file)
+        missing = sorted(names - set(ids))
+        if missing:
+            raise ValueError(f"--categories-file {categories_file} has no id for {', '.join(map(repr, missing))}")
+        return ids, f"file:{categories_file}"
+    if mode is CategoryMode.TASK and sources == {"umd"} and names <= set(UMD_AFFORDANCE_IDS):
+        return {n: UMD_AFFORDANCE_IDS[n] for n in names}, "umd"
+    if mode is CategoryMode.TASK and sources == {"agd20k"} and names <= set(AGD20K_SEEN):
+        return {n: AGD20K_SEEN.index(n) + 1 for n in names}, "agd20k"
+    return {name: i + 1 for i, name in enumerate(sorted(names))}, "sorted"
+
+
+def select_rows(rows: list[dict[str, Any]], splits: list[str] | None, statuses: list[str] | None) -> list[dict]:
+    if splits:
+        rows = [r for r in rows if r["split"] in set(splits)]
+    if statuses:
+        rows = [r for r in rows if r["status"] in set(statuses)]
+    return rows
 
 
 def coco_dataset(
@@ -102,17 +213,33 @@ def coco_dataset(
     categories: CategoryMode | str = CategoryMode.TASK,
     progress: bool = False,
     image_root: Path | None = None,
+    *,
+    absolute_paths: bool = False,
+    categories_file: Path | None = None,
+    splits: list[str] | None = None,
+    statuses: list[str] | None = None,
 ) -> dict:
-    """The COCO dict of a records table; file names relative to `image_root` when given."""
+    """The COCO dict of a records table.
+
+    `file_name` is relative to `image_root` (default: the manifest's root, see `manifest_root`), or the
+    absolute `rgb_path` with `absolute_paths`. `splits` / `statuses` keep only those records.
+    """
     mode = CategoryMode(categories)
-    rows = _rows(table)
+    if absolute_paths and image_root is not None:
+        raise ValueError("give --image-root or --absolute-paths, not both")
+    all_rows = _rows(table)
+    rows = select_rows(all_rows, splits, statuses)
     with_mask = [r for r in rows if r["mask"] is not None]
     skipped = Counter(r["status"] for r in rows if r["mask"] is None)
     for r in with_mask:
         if mode is CategoryMode.PART and not r["part"]:
             raise ValueError(f"record ({r['item_id']}, {r['task']}) has a mask but no part name")
-    names = sorted({r["task"] if mode is CategoryMode.TASK else r["part"] for r in with_mask})
-    cat_id = {name: i + 1 for i, name in enumerate(names)}
+    names = {r["task"] if mode is CategoryMode.TASK else r["part"] for r in with_mask}
+    ids, id_source = category_ids(names, mode, {r["source"] for r in with_mask}, categories_file)
+    listed = sorted(ids) if categories_file is not None else sorted(names)
+    cat_id = {name: ids[name] for name in sorted(listed, key=lambda n: ids[n])}
+    if not absolute_paths and image_root is None:
+        image_root = manifest_root(with_mask)
     images: dict[str, dict[str, Any]] = {}
     annotations = []
     # Areas and boxes for every mask in one pycocotools call each (per-mask calls dominate large runs).
@@ -165,7 +292,12 @@ def coco_dataset(
             "description": "oval-prompt affordance labels",
             "date_created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
             "categories_are": mode.value,
+            "category_ids": id_source,
+            "image_root": None if image_root is None else str(image_root),
+            "splits": sorted(splits) if splits else None,
+            "statuses": sorted(statuses) if statuses else None,
             "records": len(rows),
+            "records_left_out_by_filters": len(all_rows) - len(rows),
             "records_without_mask": dict(sorted(skipped.items())),
         },
         "licenses": [],
@@ -184,9 +316,13 @@ def export_coco(
     categories: CategoryMode | str = "task",
     progress: bool = False,
     image_root: Path | None = None,
+    **options: Any,
 ) -> dict:
-    """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict."""
-    data = coco_dataset(read_records(Path(out_dir), COLUMNS), categories, progress, image_root)
+    """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict.
+
+    `options`: absolute_paths, categories_file, splits, statuses (see `coco_dataset`).
+    """
+    data = coco_dataset(read_records(Path(out_dir), COLUMNS), categories, progress, image_root, **options)
     atomic_write_text(Path(out_path), json.dumps(data))
     return data
 
@@ -204,18 +340,38 @@ def coco(
         Path | None,
         typer.Option(
             "--image-root",
-            help="Write file_name relative to this folder (e.g. the dataset root).",
+            help="Write file_name relative to this folder (default: the manifest's root).",
             show_default=False,
         ),
+    ] = None,
+    absolute_paths: Annotated[
+        bool, typer.Option("--absolute-paths", help="Write file_name as the records' absolute rgb_path.")
+    ] = False,
+    categories_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--categories-file",
+            help="JSON with the category ids to use (a COCO file, [{id, name}], [names] or {name: id}).",
+            show_default=False,
+        ),
+    ] = None,
+    split: Annotated[
+        list[str] | None, typer.Option("--split", help="Only records of this split (repeatable).")
+    ] = None,
+    status: Annotated[
+        list[str] | None, typer.Option("--status", help="Only records with this status (repeatable).")
     ] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ) -> None:
     """Export a run's part masks as COCO instances (RLE masks, boxes).
 
     One image per item; categories are the tasks (default) or the part
-    names. Each instance also carries task, object, part, status, the
-    mask score and the chosen object's box. Records without a mask are
-    counted in info.records_without_mask and left out.
+    names, with stable ids (UMD's label ids, AGD20K's affordance order,
+    a --categories-file, else sorted names). Each instance also carries
+    task, object, part, status, the mask score and the chosen object's
+    box. Records without a mask are counted in info.records_without_mask
+    and left out. file_name is relative to the manifest's root unless
+    --image-root or --absolute-paths says otherwise.
 
     Examples:
 
@@ -224,11 +380,16 @@ def coco(
         oval export coco runs/umd -o parts.json --categories part
 
         oval export coco runs/umd -o coco.json --image-root /data/umd
+
+        oval export coco runs/umd -o test.json --split test --status ok
     """
     try:
-        data = export_coco(out, output, categories, progress, image_root)
+        data = export_coco(
+            out, output, categories, progress, image_root,
+            absolute_paths=absolute_paths, categories_file=categories_file, splits=split, statuses=status,
+        )
     except (RunError, ValueError) as exc:
-        typer.echo(f"oval export coco: {exc}", err=True)
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     typer.echo(
         f"{output}: {len(data['annotations'])} instances on {len(data['images'])} images, "

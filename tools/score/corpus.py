@@ -52,6 +52,9 @@ def _problem(kind: str, unit: Unit, task: str | None, path: str | None, error: s
 
 def _prediction(unit: Unit, t: Target, shape: tuple[int, int] | None, out: Scored) -> np.ndarray | None:
     """The prediction, or None (all zeros) with the reason recorded when it is missing or unusable."""
+    if t.bad_id is not None:
+        out.problems.append(_problem("bad_prediction", unit, t.task, None, t.bad_id))
+        return None
     if t.missing_png is not None:
         out.problems.append(_problem("missing_prediction", unit, t.task, t.missing_png, "no such file"))
         return None

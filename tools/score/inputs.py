@@ -8,6 +8,9 @@ prediction) or from a folder of PNGs named
 where `image_id` is the record's `item_id` without a trailing `:<task>` (AGD20K per-task rows), e.g.
 `DIR/tools/mug_01/mug_01_00000001/grasp.png` or `DIR/Seen/testset/egocentric/cut/knife/knife_001/cut.png`.
 PNGs are single-channel 8- or 16-bit; values are divided by 255 (65535), so save binary masks as 0/255.
+A component longer than 120 characters is looked up shortened with a hash, as `oval export masks` writes
+it (tools/export/paths.py). An id or task that would leave DIR (empty, absolute, `.`/`..` components, a
+backslash or NUL) is never looked up: it counts as a bad prediction.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import pyarrow as pa
 from schemas.rle import decode_mask
 from storage import run_folder
 from storage.errors import RunError
+from tools.export.paths import bounded, raw_id_parts
 
 RECORD_COLUMNS = ("item_id", "task", "label_path", "mask", "status", "split", "object_label", "source")
 
@@ -42,6 +46,7 @@ class Target:
     mask: dict[str, Any] | None = None  # COCO RLE from the record
     png: str | None = None  # a predictions-folder file (None and no mask: all zeros)
     missing_png: str | None = None  # the predictions-folder path that was looked for and absent
+    bad_id: str | None = None  # why no predictions-folder path was looked up for this id
 
 
 @dataclass
@@ -77,8 +82,18 @@ def image_id(item_id: str, task: str) -> str:
     return item_id[: -len(suffix)] if item_id.endswith(suffix) else item_id
 
 
-def prediction_path(pred_dir: Path, item_id: str, task: str) -> Path:
-    return Path(pred_dir) / image_id(item_id, task) / f"{task}.png"
+def prediction_relpath(item_id: str, task: str) -> str | None:
+    """`<image_id>/<task>.png` inside a predictions folder, or None for an id or task that would leave it."""
+    parts = raw_id_parts(image_id(item_id, task))
+    task_parts = raw_id_parts(task)
+    if parts is None or task_parts is None or len(task_parts) != 1:
+        return None
+    return "/".join([*parts, bounded(f"{task}.png", keep_suffix=".png")])
+
+
+def prediction_path(pred_dir: Path, item_id: str, task: str) -> Path | None:
+    rel = prediction_relpath(item_id, task)
+    return None if rel is None else Path(pred_dir) / rel
 
 
 _INSTANCE = re.compile(r"_\d+$")
@@ -168,6 +183,12 @@ def _target(task: str, status: str, mask: Any, pred_dir: Path | None, item_id: s
     if pred_dir is None:
         return Target(task=task, status=status, mask=mask)
     path = prediction_path(pred_dir, item_id, task)
+    if path is None:
+        return Target(
+            task=task,
+            status="bad_prediction",
+            bad_id=f"item id {item_id!r} / task {task!r} would leave the predictions folder; not read",
+        )
     if path.is_file():
         return Target(task=task, status="prediction", png=str(path))
     return Target(task=task, status="missing_prediction", missing_png=str(path))

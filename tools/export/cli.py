@@ -8,6 +8,7 @@ from tools.export.coco import coco
 from tools.export.contact_graspnet import contact_graspnet
 from tools.export.graspnet import graspnet
 from tools.export.masks import masks
+from tools.export.planar import cornell, jacquard
 from tools.export.yolo import yolo_seg
 
 app = typer.Typer(help="Export a run's records to other formats.", no_args_is_help=True)
@@ -16,4 +17,6 @@ app.command("coco")(coco)
 app.command("graspnet")(graspnet)
 app.command("contact-graspnet")(contact_graspnet)
 app.command("masks")(masks)
+app.command("cornell")(cornell)
+app.command("jacquard")(jacquard)
 app.command("yolo-seg")(yolo_seg)

@@ -10,9 +10,9 @@ from test_export_grasp import make_grasp
 from schemas.record import new_record, records_table
 from storage.atomic import EXPORT_MARKER, atomic_folder
 from storage.errors import RunError
+from storage.paths import MAX_COMPONENT, bounded, check_plan, raw_id_parts, record_path
 from tools.export.contact_graspnet import export_contact_graspnet
 from tools.export.graspnet import export_graspnet
-from tools.export.paths import MAX_COMPONENT, bounded, check_plan, raw_id_parts, record_path
 
 
 def _run(tmp_path, specs):

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tools.score.inputs import Target, image_id, load_png, load_prediction, object_of, prediction_path, split_of
+from storage.paths import image_id
+from tools.score.inputs import Target, load_png, load_prediction, object_of, prediction_path, split_of
 
 
 def test_prediction_naming():

@@ -8,7 +8,7 @@ exported records; -1 when a record has none).
 Files: DIR/<item_id>__<task>.npy, the item id's `/` kept as folders and any other character outside
 [A-Za-z0-9._-] replaced by `_` (`tools/mug_01/mug_01_00000001` + `grasp` ->
 `tools/mug_01/mug_01_00000001__grasp.npy`); a component over 120 characters is shortened with a hash
-(tools/export/paths.py). DIR/index.jsonl lists every file with its item id, task, object, number of
+(storage/paths.py). DIR/index.jsonl lists every file with its item id, task, object, number of
 grasps, grasp frame and world_from_camera. DIR is written whole or not at all (storage.atomic.atomic_folder).
 """
 
@@ -24,8 +24,8 @@ import typer
 
 from storage.atomic import atomic_folder, atomic_write
 from storage.errors import RunError
+from storage.paths import check_plan, record_path
 from storage.run_folder import read_records
-from tools.export.paths import check_plan, record_path
 
 COLUMNS = ["item_id", "task", "status", "object_label", "grasps", "grasp_frame", "world_from_camera"]
 MU_GRID = np.round(np.arange(1, 11) / 10.0, 1)

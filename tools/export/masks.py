@@ -24,9 +24,8 @@ from tqdm import tqdm
 from schemas.rle import decode_mask
 from storage.atomic import atomic_folder, atomic_write_bytes, atomic_write_text
 from storage.errors import RunError
+from storage.paths import check_plan, prediction_relpath
 from storage.run_folder import read_records
-from tools.export.paths import check_plan
-from tools.score.inputs import prediction_relpath
 
 COLUMNS = ["item_id", "task", "status", "mask", "split"]
 OWN_FILES = ("index.jsonl",)

@@ -34,8 +34,8 @@ from tqdm import tqdm
 from storage.atomic import atomic_folder, atomic_write_bytes, atomic_write_text
 from storage.datafiles import load_depth, load_rgb
 from storage.errors import InputError, RunError
+from storage.paths import check_plan, safe_component
 from storage.run_folder import load_run_json, read_records
-from tools.export.paths import check_plan, safe_component
 from tools.export.yolo import image_name
 
 COLUMNS = ["item_id", "task", "status", "grasps", "rgb_path", "depth_path", "intrinsics", "split"]

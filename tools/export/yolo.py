@@ -33,9 +33,9 @@ from schemas.rle import decode_mask
 from schemas.vocab import AGD20K_SEEN, UMD_AFFORDANCES
 from storage.atomic import atomic_folder, atomic_write_text
 from storage.errors import RunError
+from storage.paths import bounded, check_plan, safe_component
 from storage.run_folder import read_records
 from tools.export.coco import CategoryMode, category_ids
-from tools.export.paths import bounded, check_plan, safe_component
 
 COLUMNS = ["item_id", "task", "status", "mask", "split", "source", "rgb_path"]
 IMAGE_SUFFIXES = {".bmp", ".dng", ".jpeg", ".jpg", ".mpo", ".png", ".tif", ".tiff", ".webp", ".pfm"}

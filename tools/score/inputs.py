@@ -9,7 +9,7 @@ where `image_id` is the record's `item_id` without a trailing `:<task>` (AGD20K 
 `DIR/tools/mug_01/mug_01_00000001/grasp.png` or `DIR/Seen/testset/egocentric/cut/knife/knife_001/cut.png`.
 PNGs are single-channel 8- or 16-bit; values are divided by 255 (65535), so save binary masks as 0/255.
 A component longer than 120 characters is looked up shortened with a hash, as `oval export masks` writes
-it (tools/export/paths.py). An id or task that would leave DIR (empty, absolute, `.`/`..` components, a
+it (storage/paths.py). An id or task that would leave DIR (empty, absolute, `.`/`..` components, a
 backslash or NUL) is never looked up: it counts as a bad prediction.
 """
 
@@ -28,7 +28,7 @@ import pyarrow as pa
 from schemas.rle import decode_mask
 from storage import run_folder
 from storage.errors import RunError
-from tools.export.paths import bounded, raw_id_parts
+from storage.paths import prediction_relpath
 
 RECORD_COLUMNS = ("item_id", "task", "label_path", "mask", "status", "split", "object_label", "source")
 
@@ -74,21 +74,6 @@ def read_records(out_dir: Path) -> pa.Table:
                                        required=("item_id", "task", "label_path", "mask", "status"))
     except RunError as exc:
         raise ScoreInputError(f"no records found: {exc}" if "record shard" not in str(exc) else str(exc)) from exc
-
-
-def image_id(item_id: str, task: str) -> str:
-    """The item id without a trailing `:<task>` (AGD20K per-task rows carry it)."""
-    suffix = ":" + task
-    return item_id[: -len(suffix)] if item_id.endswith(suffix) else item_id
-
-
-def prediction_relpath(item_id: str, task: str) -> str | None:
-    """`<image_id>/<task>.png` inside a predictions folder, or None for an id or task that would leave it."""
-    parts = raw_id_parts(image_id(item_id, task))
-    task_parts = raw_id_parts(task)
-    if parts is None or task_parts is None or len(task_parts) != 1:
-        return None
-    return "/".join([*parts, bounded(f"{task}.png", keep_suffix=".png")])
 
 
 def prediction_path(pred_dir: Path, item_id: str, task: str) -> Path | None:

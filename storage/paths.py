@@ -83,3 +83,21 @@ def check_plan(paths: Iterable[tuple[str, str]], reserved: Iterable[str] = ()) -
             if p in owner:
                 raise RunError(f"{who} needs {p!r} as a folder, but {owner[p]} writes a file there")
             folders.setdefault(p, who)
+
+
+# ---- the predictions folder that `oval score --predictions` reads and `oval export masks` writes ----
+
+
+def image_id(item_id: str, task: str) -> str:
+    """The item id without a trailing `:<task>` (AGD20K per-task rows carry it)."""
+    suffix = ":" + task
+    return item_id[: -len(suffix)] if item_id.endswith(suffix) else item_id
+
+
+def prediction_relpath(item_id: str, task: str) -> str | None:
+    """`<image_id>/<task>.png` inside a predictions folder, or None for an id or task that would leave it."""
+    parts = raw_id_parts(image_id(item_id, task))
+    task_parts = raw_id_parts(task)
+    if parts is None or task_parts is None or len(task_parts) != 1:
+        return None
+    return "/".join([*parts, bounded(f"{task}.png", keep_suffix=".png")])

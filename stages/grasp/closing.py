@@ -8,6 +8,10 @@ under the open fingers is `clearance` farther. The jaws then close along the axi
 a jaw stops at the first pixel under its pad that is nearer than the fingertips. The gripper is centred
 between the two stops and checked again; the stopping pixels are the contacts, and their depth-gradient
 normals give the smallest friction coefficient at which the pair is force-closure.
+
+The steps, each a function below: candidate axes -> the sample grid along them -> close around the
+guess -> centre the gripper and close again -> contacts -> jaw width, friction, on-part and depth
+support -> the checks that keep or reject each candidate.
 """
 
 from __future__ import annotations
@@ -21,6 +25,18 @@ from stages.grasp.candidates import DepthView
 from stages.grasp.options import AntipodalOptions
 
 PAD_SAMPLES = 5  # samples across a finger pad (along the grasp's z axis)
+PAD_ROWS = np.linspace(-0.5, 0.5, PAD_SAMPLES).astype(np.float32)  # pad rows, in finger heights
+MID = PAD_SAMPLES // 2  # the pad's centre row
+
+MAX_CENTRING_SHIFT = 0.15  # how far the gripper may move to centre between the stops, x gripper_width
+TOUCH_PX = 1  # a pad row touches when it stops within this many steps of its jaw's stop
+HALF_PX = 0.5  # a contact lies on the jaw face: half a step before (jaw 1) or after (jaw 2) its sample
+WIDTH_TOLERANCE = 1e-6  # relative slack on "the part fits the opening" (rounding, not geometry)
+ROW_GAP_COST = 10.0  # pick_rows: a step between the two contact rows costs this many steps off-centre
+
+_MIN_SCALE = 1e-12  # floor of |step - centre| / f (m per unit depth): no division by zero at the centre
+_NORM_EPS = 1e-15  # added to vector lengths before dividing by them
+_MIN_COS = 1e-9  # contact lines at or below this cosine to a normal are not force-closure at any mu
 
 
 @dataclass
@@ -44,8 +60,10 @@ class Closed:
         return len(self.tip)
 
 
-PAD_ROWS = np.linspace(-0.5, 0.5, PAD_SAMPLES).astype(np.float32)  # pad rows, in finger heights
-MID = PAD_SAMPLES // 2
+_K = np.arange(PAD_SAMPLES)
+_PAIR_COST = (
+    np.abs(_K[:, None] - _K[None, :]) * ROW_GAP_COST + np.abs(_K - MID)[:, None] + np.abs(_K - MID)[None, :]
+)[None]
 
 
 def pick_rows(touch1: np.ndarray, touch2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -56,10 +74,58 @@ def pick_rows(touch1: np.ndarray, touch2: np.ndarray) -> tuple[np.ndarray, np.nd
     return best // PAD_SAMPLES, best % PAD_SAMPLES
 
 
-_K = np.arange(PAD_SAMPLES)
-_PAIR_COST = (
-    np.abs(_K[:, None] - _K[None, :]) * 10.0 + np.abs(_K - MID)[:, None] + np.abs(_K - MID)[None, :]
-)[None]
+@dataclass
+class _Axes:
+    """Each candidate's closing axis in the crop, and its pixel scales."""
+
+    cu: np.ndarray  # (M,) the guess's centre (u, v): midway between the contact guesses
+    cv: np.ndarray
+    au: np.ndarray  # (M,) unit closing axis (u, v); the pad runs along (-av, au)
+    av: np.ndarray
+    length: np.ndarray  # (M,) distance between the contact guesses (px)
+    f_ax: np.ndarray  # (M,) px per (m / depth) along the axis
+    pad_off: np.ndarray  # (M, K) the pad rows' offsets from the axis (px), float32
+    shift_max: np.ndarray  # (M,) how far the gripper may move to centre (px)
+
+
+@dataclass
+class _Grid:
+    """Depth sampled on a (candidate, pad row, step along the axis) grid at 1 px steps."""
+
+    s: np.ndarray  # (S,) steps along the axis from the guess's centre (px), float32
+    flat: np.ndarray  # (M, K, S) flat crop index of each sample
+    zq: np.ndarray  # (M, K, S) depth of each sample (m)
+    z_top: np.ndarray  # (M,) nearest depth on the axis between the contact guesses (m), float64
+
+
+@dataclass
+class _Stops:
+    """Fingertip depth and where the jaws stop, per pad row, for grippers at given centres."""
+
+    tip: np.ndarray  # (M,) fingertip depth (m)
+    row_hit: np.ndarray  # (M, K) the pad row meets something between the jaws
+    first: np.ndarray  # (M, K) first occupied step per pad row, from jaw 1
+    last: np.ndarray  # (M, K) last occupied step per pad row (jaw 2's stop)
+    s_first: np.ndarray  # (M, K) the step of `first` (+inf without a hit)
+    s_last: np.ndarray  # (M, K) the step of `last` (-inf without a hit)
+
+
+@dataclass
+class _Contacts:
+    """Where the centred gripper's jaws touch: one pad row per jaw."""
+
+    s1: np.ndarray  # (M,) the jaws' stops (steps along the axis)
+    s2: np.ndarray
+    touch1: np.ndarray  # (M, K) pad rows of jaw 1 that touch at its stop
+    touch2: np.ndarray
+    f1: np.ndarray  # (M,) the contact pixels (flat crop index)
+    f2: np.ndarray
+    p1u: np.ndarray  # (M,) the contacts on the jaw faces (crop pixels)
+    p1v: np.ndarray
+    p2u: np.ndarray
+    p2v: np.ndarray
+    z1: np.ndarray  # (M,) the contacts' depths, no farther than the fingertips (m)
+    z2: np.ndarray
 
 
 def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: AntipodalOptions) -> Closed:
@@ -67,137 +133,190 @@ def close_jaws(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: Anti
 
     Positions are sampled on a (candidate, pad row, step along the axis) grid at 1 px steps. Fingers
     reaching beyond the image meet the crop's zero-depth padding and fail the room check."""
-    h, w = view.z.shape
-    fx, fy = view.fx, view.fy
-    n = len(a_pts)
+    axes = _candidate_axes(view, a_pts, b_pts, opts)
+    grid = _sample_grid(view, axes, opts)
+    shift, centred, stops = _centre_gripper(axes, grid, opts)
+    contacts = _contacts(view, axes, grid, stops)
+    width = _jaw_width(view, axes, contacts)
+    mu = _min_friction(view, contacts)
+    gu_c, gv_c = axes.cu + shift * axes.au, axes.cv + shift * axes.av  # the grasp centre: the centred gripper's
+    checks = (
+        (f"the jaws stop off-centre by more than {MAX_CENTRING_SHIFT * 100:.0f} % of the opening", centred),
+        ("no room for the fingers above the surface under them", (stops.tip - grid.z_top) >= opts.min_depth_offset),
+        ("the jaws close on nothing", stops.row_hit.any(axis=1)),
+        ("a contact or the centre falls outside the part mask", _on_part(view, contacts, gu_c, gv_c)),
+        ("the part is wider than the gripper opening", width <= opts.gripper_width * (1 + WIDTH_TOLERANCE)),
+        (f"not force-closure at friction_coef {opts.friction_coef}", mu <= opts.friction_coef),
+    )
+    keep = np.logical_and.reduce([ok for _, ok in checks])
+    idx = np.flatnonzero(keep)
+    support = _depth_support(view, grid, contacts)
+    return Closed(
+        p1=np.stack([contacts.p1u[idx], contacts.p1v[idx]], axis=1),
+        p2=np.stack([contacts.p2u[idx], contacts.p2v[idx]], axis=1),
+        z1=contacts.z1[idx],
+        z2=contacts.z2[idx],
+        z_top=grid.z_top[idx],
+        tip=stops.tip[idx],
+        min_mu=mu[idx],
+        support=support[idx],
+        axis=np.stack([axes.au[idx], axes.av[idx]], axis=1),
+        centre=np.stack([gu_c[idx], gv_c[idx]], axis=1),
+        index=idx,
+        rejected=Counter() if keep.any() else _rejections(checks, len(a_pts)),
+    )
+
+
+def _candidate_axes(view: DepthView, a_pts: np.ndarray, b_pts: np.ndarray, opts: AntipodalOptions) -> _Axes:
     du, dv = b_pts[:, 0] - a_pts[:, 0], b_pts[:, 1] - a_pts[:, 1]
     length = np.sqrt(du * du + dv * dv)
-    au, av = du / length, dv / length  # closing axis; the pad runs along (-av, au)
-    cu, cv_ = a_pts[:, 0] + 0.5 * du, a_pts[:, 1] + 0.5 * dv
-    z_c = np.maximum(view.z[(cv_ + 0.5).astype(np.intp), (cu + 0.5).astype(np.intp)], view.z_near)
-    f_ax = 1.0 / np.sqrt((au / fx) ** 2 + (av / fy) ** 2)  # px per (m / depth) along the axis
-    f_pp = 1.0 / np.sqrt((av / fx) ** 2 + (au / fy) ** 2)  # ... and along the pad
-    off = PAD_ROWS[None, :] * (opts.finger_height * f_pp / z_c).astype(np.float32)[:, None]  # (M, K)
-    outer = 0.5 * opts.gripper_width + opts.finger_width  # the fingers' outer faces (m from the centre)
-    shift_max = 0.15 * opts.gripper_width * f_ax / z_c  # how far the gripper may move to centre (px)
-    smax = int(np.ceil(outer * f_ax.max() / view.z_near + shift_max.max()))
-    s = np.arange(-smax, smax + 1, dtype=np.float32)
+    au, av = du / length, dv / length
+    cu, cv = a_pts[:, 0] + 0.5 * du, a_pts[:, 1] + 0.5 * dv
+    z_c = np.maximum(view.z[(cv + 0.5).astype(np.intp), (cu + 0.5).astype(np.intp)], view.z_near)
+    f_ax = 1.0 / np.sqrt((au / view.fx) ** 2 + (av / view.fy) ** 2)
+    f_pp = 1.0 / np.sqrt((av / view.fx) ** 2 + (au / view.fy) ** 2)  # ... and along the pad
+    pad_off = PAD_ROWS[None, :] * (opts.finger_height * f_pp / z_c).astype(np.float32)[:, None]
+    shift_max = MAX_CENTRING_SHIFT * opts.gripper_width * f_ax / z_c
+    return _Axes(cu=cu, cv=cv, au=au, av=av, length=length, f_ax=f_ax, pad_off=pad_off, shift_max=shift_max)
 
-    # (M, K, S) sample pixels as flat crop indices: the axis line's pixel plus the pad row's offset
-    # (each rounded on its own, within a pixel of the exact position).
-    line = np.rint(cv_[:, None] + s * av[:, None]).astype(np.int32) * w
-    line += np.rint(cu[:, None] + s * au[:, None]).astype(np.int32)  # (M, S)
-    pad = np.rint(off * au[:, None]).astype(np.int32) * w
-    pad += np.rint(-off * av[:, None]).astype(np.int32)  # (M, K)
+
+def _outer(opts: AntipodalOptions) -> float:
+    """The fingers' outer faces (m from the gripper's centre)."""
+    return 0.5 * opts.gripper_width + opts.finger_width
+
+
+def _sample_grid(view: DepthView, axes: _Axes, opts: AntipodalOptions) -> _Grid:
+    h, w = view.z.shape
+    smax = int(np.ceil(_outer(opts) * axes.f_ax.max() / view.z_near + axes.shift_max.max()))
+    s = np.arange(-smax, smax + 1, dtype=np.float32)
+    # The axis line's pixel plus the pad row's offset, each rounded on its own (within a pixel of the
+    # exact position).
+    line = np.rint(axes.cv[:, None] + s * axes.av[:, None]).astype(np.int32) * w
+    line += np.rint(axes.cu[:, None] + s * axes.au[:, None]).astype(np.int32)  # (M, S)
+    pad = np.rint(axes.pad_off * axes.au[:, None]).astype(np.int32) * w
+    pad += np.rint(-axes.pad_off * axes.av[:, None]).astype(np.int32)  # (M, K)
     flat = line[:, None, :] + pad[:, :, None]
     np.clip(flat, 0, h * w - 1, out=flat)  # a no-op: the crop's margin covers the fingers' reach
     zq = view.z.ravel()[flat]
-    z_top = np.where(np.abs(s) <= 0.5 * length[:, None], zq[:, MID, :], np.inf).min(axis=1).astype(np.float64)
-    inner = 0.5 * opts.gripper_width
+    between_guesses = np.abs(s) <= 0.5 * axes.length[:, None]
+    z_top = np.where(between_guesses, zq[:, MID, :], np.inf).min(axis=1).astype(np.float64)
+    return _Grid(s=s, flat=flat, zq=zq, z_top=z_top)
 
-    def close(centre: np.ndarray, rows: slice = slice(None)):
-        """Fingertip depth and jaw stops for grippers centred `centre` px along the axis from c0.
 
-        A sample's surface point lies |s - centre| * depth / f metres from the gripper's centre: the
-        fingers (prisms along the approach) hold [gripper_width / 2, + finger_width] at every depth,
-        so whether a pixel is under a finger or between the jaws depends on its own depth. As depth
-        bounds per (candidate, step): under a finger when lo <= depth <= hi, between the jaws below lo."""
-        scale = np.maximum(np.abs(s[None, :] - centre[:, None]) / f_ax[:, None], 1e-12)  # (M, S)
-        lo = (inner / scale).astype(np.float32)[:, None, :]
-        hi = (outer / scale).astype(np.float32)[:, None, :]
-        z = zq[:, rows, :]
-        finger = z >= lo
-        finger &= z <= hi
-        z_floor = np.min(z, axis=(1, 2), where=finger, initial=np.inf)
-        tip = np.minimum(z_top + opts.depth_offset, z_floor - opts.clearance)
-        occ = z < np.minimum(lo, tip.astype(np.float32)[:, None, None])  # between the jaws, nearer than tips
-        row_hit = occ.any(axis=2)  # (M, K)
-        first = np.argmax(occ, axis=2)  # first occupied step per pad row, from jaw 1
-        last = (len(s) - 1) - np.argmax(occ[:, :, ::-1], axis=2)
-        s_first = np.where(row_hit, s[first], np.inf)
-        s_last = np.where(row_hit, s[last], -np.inf)
-        return tip, occ, row_hit, first, last, s_first, s_last
+def _close(axes: _Axes, grid: _Grid, opts: AntipodalOptions, centre: np.ndarray, rows: slice = slice(None)) -> _Stops:
+    """Fingertip depth and jaw stops for grippers centred `centre` px along the axis from the guess's centre.
 
-    # Close around the guess, then centre the gripper between where the jaws stopped and check again:
-    # the reported grasp is the centred gripper, so its fingers are the ones checked for collisions.
-    *_, s_first, s_last = close(np.zeros(n), slice(MID, MID + 1))  # the pads' centre rows suffice
-    lo, hi = s_first.min(axis=1), s_last.max(axis=1)
+    A sample's surface point lies |s - centre| * depth / f metres from the gripper's centre: the
+    fingers (prisms along the approach) hold [gripper_width / 2, + finger_width] at every depth,
+    so whether a pixel is under a finger or between the jaws depends on its own depth. As depth
+    bounds per (candidate, step): under a finger when lo <= depth <= hi, between the jaws below lo."""
+    s = grid.s
+    scale = np.maximum(np.abs(s[None, :] - centre[:, None]) / axes.f_ax[:, None], _MIN_SCALE)  # (M, S)
+    lo = (0.5 * opts.gripper_width / scale).astype(np.float32)[:, None, :]
+    hi = (_outer(opts) / scale).astype(np.float32)[:, None, :]
+    z = grid.zq[:, rows, :]
+    finger = z >= lo
+    finger &= z <= hi
+    z_floor = np.min(z, axis=(1, 2), where=finger, initial=np.inf)
+    tip = np.minimum(grid.z_top + opts.depth_offset, z_floor - opts.clearance)
+    occ = z < np.minimum(lo, tip.astype(np.float32)[:, None, None])  # between the jaws, nearer than tips
+    row_hit = occ.any(axis=2)
+    first = np.argmax(occ, axis=2)
+    last = (len(s) - 1) - np.argmax(occ[:, :, ::-1], axis=2)
+    s_first = np.where(row_hit, s[first], np.inf)
+    s_last = np.where(row_hit, s[last], -np.inf)
+    return _Stops(tip=tip, row_hit=row_hit, first=first, last=last, s_first=s_first, s_last=s_last)
+
+
+def _centre_gripper(axes: _Axes, grid: _Grid, opts: AntipodalOptions) -> tuple[np.ndarray, np.ndarray, _Stops]:
+    """Close around the guess, then centre the gripper between where the jaws stopped and close again:
+    the reported grasp is the centred gripper, so its fingers are the ones checked for collisions.
+
+    Returns the shift (px along the axis; 0 where centring is refused), whether the gripper could be
+    centred within MAX_CENTRING_SHIFT, and the centred gripper's stops."""
+    guess = _close(axes, grid, opts, np.zeros(len(axes.cu)), slice(MID, MID + 1))  # the pads' centre rows suffice
+    lo, hi = guess.s_first.min(axis=1), guess.s_last.max(axis=1)
     hit = np.isfinite(lo)
     shift = np.where(hit, 0.5 * (np.where(hit, lo, 0) + np.where(hit, hi, 0)), 0.0)
-    centred = np.abs(shift) <= shift_max
+    centred = np.abs(shift) <= axes.shift_max
     shift = np.where(centred, shift, 0.0)
-    tip, occ, row_hit, first, last, s_first, s_last = close(shift)
-    s1, s2 = s_first.min(axis=1), s_last.max(axis=1)  # where the jaws stop
-    touch1 = row_hit & (s_first <= s1[:, None] + 1)
-    touch2 = row_hit & (s_last >= s2[:, None] - 1)
+    return shift, centred, _close(axes, grid, opts, shift)
+
+
+def _contacts(view: DepthView, axes: _Axes, grid: _Grid, stops: _Stops) -> _Contacts:
+    s = grid.s
+    s1, s2 = stops.s_first.min(axis=1), stops.s_last.max(axis=1)  # where the jaws stop
+    touch1 = stops.row_hit & (stops.s_first <= s1[:, None] + TOUCH_PX)
+    touch2 = stops.row_hit & (stops.s_last >= s2[:, None] - TOUCH_PX)
     k1, k2 = pick_rows(touch1, touch2)
-
-    m = np.arange(n)
-    i1, i2 = first[m, k1], last[m, k2]
-    f1, f2 = flat[m, k1, i1], flat[m, k2, i2]  # the contact pixels (flat crop index)
-    t1, t2 = off[m, k1], off[m, k2]
-    p1u = cu + (s[i1] - 0.5) * au - t1 * av
-    p1v = cv_ + (s[i1] - 0.5) * av + t1 * au
-    p2u = cu + (s[i2] + 0.5) * au - t2 * av
-    p2v = cv_ + (s[i2] + 0.5) * av + t2 * au
+    m = np.arange(len(s1))
+    i1, i2 = stops.first[m, k1], stops.last[m, k2]
+    f1, f2 = grid.flat[m, k1, i1], grid.flat[m, k2, i2]
+    t1, t2 = axes.pad_off[m, k1], axes.pad_off[m, k2]
+    cu, cv, au, av = axes.cu, axes.cv, axes.au, axes.av
     zflat = view.z.ravel()
-    z1, z2 = np.minimum(zflat[f1], tip), np.minimum(zflat[f2], tip)
+    return _Contacts(
+        s1=s1,
+        s2=s2,
+        touch1=touch1,
+        touch2=touch2,
+        f1=f1,
+        f2=f2,
+        p1u=cu + (s[i1] - HALF_PX) * au - t1 * av,
+        p1v=cv + (s[i1] - HALF_PX) * av + t1 * au,
+        p2u=cu + (s[i2] + HALF_PX) * au - t2 * av,
+        p2v=cv + (s[i2] + HALF_PX) * av + t2 * au,
+        z1=np.minimum(zflat[f1], stops.tip),
+        z2=np.minimum(zflat[f2], stops.tip),
+    )
 
-    # Width at the contacts' depth, from the back-projected contacts.
-    x1u, x1v = (p1u - view.cx) * z1 / fx, (p1v - view.cy) * z1 / fy
-    x2u, x2v = (p2u - view.cx) * z2 / fx, (p2v - view.cy) * z2 / fy
-    ex, ey = au / fx, av / fy  # the closing direction in the camera's xy plane
+
+def _jaw_width(view: DepthView, axes: _Axes, c: _Contacts) -> np.ndarray:
+    """The jaw opening at the contacts (m): the back-projected contacts' distance along the closing
+    direction in the camera's xy plane."""
+    fx, fy = view.fx, view.fy
+    x1u, x1v = (c.p1u - view.cx) * c.z1 / fx, (c.p1v - view.cy) * c.z1 / fy
+    x2u, x2v = (c.p2u - view.cx) * c.z2 / fx, (c.p2v - view.cy) * c.z2 / fy
+    ex, ey = axes.au / fx, axes.av / fy
     el = np.sqrt(ex * ex + ey * ey)
-    width = np.abs((x2u - x1u) * ex + (x2v - x1v) * ey) / el  # the jaw opening at the contacts
+    return np.abs((x2u - x1u) * ex + (x2v - x1v) * ey) / el
 
-    # Force closure: outward normals (metric image-plane depth gradients) against the contact line.
+
+def _min_friction(view: DepthView, c: _Contacts) -> np.ndarray:
+    """The smallest friction coefficient at which the contacts are force-closure: outward normals
+    (metric image-plane depth gradients) against the line between the contacts."""
+    fx, fy = view.fx, view.fy
     gu, gv = view.gu.ravel(), view.gv.ravel()
-    n1u, n1v, n2u, n2v = gu[f1] * fx, gv[f1] * fy, gu[f2] * fx, gv[f2] * fy
-    eu, ev = (p2u - p1u) / fx, (p2v - p1v) / fy
-    el = np.sqrt(eu * eu + ev * ev) + 1e-15
-    c1 = -(n1u * eu + n1v * ev) / ((np.sqrt(n1u * n1u + n1v * n1v) + 1e-15) * el)
-    c2 = (n2u * eu + n2v * ev) / ((np.sqrt(n2u * n2u + n2v * n2v) + 1e-15) * el)
-    c = np.minimum(c1, c2)
-    mu = np.where(c > 1e-9, np.sqrt(np.maximum(1.0 - c * c, 0.0)) / np.maximum(c, 1e-9), np.inf)
+    n1u, n1v, n2u, n2v = gu[c.f1] * fx, gv[c.f1] * fy, gu[c.f2] * fx, gv[c.f2] * fy
+    eu, ev = (c.p2u - c.p1u) / fx, (c.p2v - c.p1v) / fy
+    el = np.sqrt(eu * eu + ev * ev) + _NORM_EPS
+    c1 = -(n1u * eu + n1v * ev) / ((np.sqrt(n1u * n1u + n1v * n1v) + _NORM_EPS) * el)
+    c2 = (n2u * eu + n2v * ev) / ((np.sqrt(n2u * n2u + n2v * n2v) + _NORM_EPS) * el)
+    cos = np.minimum(c1, c2)
+    return np.where(cos > _MIN_COS, np.sqrt(np.maximum(1.0 - cos * cos, 0.0)) / np.maximum(cos, _MIN_COS), np.inf)
 
-    gu_c, gv_c = cu + shift * au, cv_ + shift * av  # the grasp centre: the centred gripper's
+
+def _on_part(view: DepthView, c: _Contacts, gu_c: np.ndarray, gv_c: np.ndarray) -> np.ndarray:
+    """Both contacts on the (grown) part mask and the grasp centre on the mask."""
+    h, w = view.z.shape
     pu_mid = (gu_c + 0.5).astype(np.intp)
     pv_mid = (gv_c + 0.5).astype(np.intp)
     near = view.near_mask.ravel()
-    on_part = near[f1] & near[f2] & view.mask[np.clip(pv_mid, 0, h - 1), np.clip(pu_mid, 0, w - 1)]
+    return near[c.f1] & near[c.f2] & view.mask[np.clip(pv_mid, 0, h - 1), np.clip(pu_mid, 0, w - 1)]
 
-    # Depth support: the share of each pad touching the part, times the valid share between the jaws.
-    between = (s >= s1[:, None]) & (s <= s2[:, None])  # (M, S)
-    valid = view.valid.ravel()[flat[:, MID, :]] & between
-    support = (touch1.mean(axis=1) + touch2.mean(axis=1)) * 0.5 * valid.sum(1) / np.maximum(between.sum(1), 1)
 
-    checks = (
-        ("the jaws stop off-centre by more than 15 % of the opening", centred),
-        ("no room for the fingers above the surface under them", (tip - z_top) >= opts.min_depth_offset),
-        ("the jaws close on nothing", row_hit.any(axis=1)),
-        ("a contact or the centre falls outside the part mask", on_part),
-        ("the part is wider than the gripper opening", width <= opts.gripper_width * (1 + 1e-6)),
-        (f"not force-closure at friction_coef {opts.friction_coef}", mu <= opts.friction_coef),
-    )
-    keep = checks[0][1] & checks[1][1] & checks[2][1] & checks[3][1] & checks[4][1] & checks[5][1]
+def _depth_support(view: DepthView, grid: _Grid, c: _Contacts) -> np.ndarray:
+    """The share of each pad touching the part, times the valid-depth share between the jaws."""
+    between = (grid.s >= c.s1[:, None]) & (grid.s <= c.s2[:, None])  # (M, S)
+    valid = view.valid.ravel()[grid.flat[:, MID, :]] & between
+    return (c.touch1.mean(axis=1) + c.touch2.mean(axis=1)) * 0.5 * valid.sum(1) / np.maximum(between.sum(1), 1)
+
+
+def _rejections(checks: tuple[tuple[str, np.ndarray], ...], n: int) -> Counter:
+    """How many candidates each check dropped, in order (a candidate counts for its first failed check)."""
     rejected: Counter = Counter()
-    if not keep.any():  # the reason is only needed when nothing survives
-        alive = np.ones(n, dtype=bool)
-        for why, ok in checks:
-            rejected[why] += int((alive & ~ok).sum())
-            alive &= ok
-    idx = np.flatnonzero(keep)
-    return Closed(
-        np.stack([p1u[idx], p1v[idx]], axis=1),
-        np.stack([p2u[idx], p2v[idx]], axis=1),
-        z1[idx],
-        z2[idx],
-        z_top[idx],
-        tip[idx],
-        mu[idx],
-        support[idx],
-        np.stack([au[idx], av[idx]], axis=1),
-        np.stack([gu_c[idx], gv_c[idx]], axis=1),
-        idx,
-        rejected,
-    )
+    alive = np.ones(n, dtype=bool)
+    for why, ok in checks:
+        rejected[why] += int((alive & ~ok).sum())
+        alive &= ok
+    return rejected

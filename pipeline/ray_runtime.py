@@ -1,4 +1,4 @@
-"""Starting or joining Ray. Local Ray stays on 127.0.0.1 (REFERENCE.md section 7)."""
+"""Starting or joining Ray. A local Ray stays on 127.0.0.1: no port of it listens on other interfaces."""
 
 from __future__ import annotations
 

@@ -96,29 +96,6 @@ RECORD_SCHEMA = pa.schema(
     ]
 )
 
-RECORD_DOCS = {
-    "item_id": "the manifest row's id",
-    "task": "the affordance labelled",
-    "source, split, rgb_path, depth_path, label_path, intrinsics, objects": "copied from the manifest",
-    "image_width, image_height": "size of the RGB image",
-    "detections": "every detection kept: label, score, box [x0,y0,x1,y1] (pixels)",
-    "object_candidates": "objects the grounder said can do the task",
-    "object_label, object_score, object_box, object_reason": "the chosen object and why",
-    "part, part_reason": "the part name that segmented and the reason given for it",
-    "parts_tried, part_reasons": "every part name tried, in order, with its reason",
-    "part_round": "re-prompt round that gave the mask (0 = the first answer), -1 when none did",
-    "mask": "COCO RLE {size: [h, w], counts}: pycocotools.mask.decode reads it",
-    "mask_score": "the segmenter's confidence for the mask",
-    "grasps": "parallel-jaw grasps on the part (see docs/grasps.md)",
-    "grasp_frame, world_from_camera": "the world frame of the top-down picks and how it was found",
-    "status, error": "ok, no_object, no_part, no_grasp, llm_unparsed, llm_error, bad_input, error; error text",
-    "llm_raw": "raw LLM answer when it could not be parsed",
-    "grounding_source": "which grounder decided (a hand-written table is marked as such)",
-    "prompt_keys": "prompt-store keys of the LLM answers used",
-    "stage_ms": "milliseconds spent per stage on this record",
-    "backends, backend_info": "backend spec strings; JSON with checkpoints, revisions and thresholds",
-}
-
 
 def new_record(item: dict[str, Any], task: str) -> dict[str, Any]:
     """A pending record for one (item, task), with the manifest's columns copied in."""

@@ -1,4 +1,5 @@
-"""Record statuses. `ok` is the only success; the run's exit code is 1 when any other appears."""
+"""Record statuses. `ok` is the only success; FAILED are the ones where the run could not label the item
+(`oval label` exits 1 when one appears; with --strict, on any status but `ok`)."""
 
 from __future__ import annotations
 
@@ -17,4 +18,6 @@ class Status(StrEnum):
     ERROR = "error"  # a bug or an unexpected failure inside a stage
 
 
-TERMINAL_FAILURES = frozenset(s for s in Status if s not in (Status.PENDING, Status.OK))
+# The item could not be labelled (a broken input, a failed server, a bug), as opposed to an answer that there
+# is no object, part or grasp to label.
+FAILED = frozenset({Status.BAD_INPUT, Status.LLM_ERROR, Status.ERROR})

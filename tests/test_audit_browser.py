@@ -15,7 +15,7 @@ from test_audit_records import write_run
 from tools.audit import build_report
 
 CHROMIUM = os.environ.get("OVAL_CHROMIUM", "/usr/bin/chromium")
-# Headless Chromium as root, kept off the network (REFERENCE.md section 7).
+# Headless Chromium as root (hence --no-sandbox), kept off the network.
 FLAGS = [
     "--headless",
     "--no-sandbox",

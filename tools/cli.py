@@ -7,6 +7,9 @@ import typer
 from cache.cli import cache_app
 from tools.audit.cli import audit
 from tools.export.cli import app as export_app
+from tools.label_cli import label_command
+from tools.manifest_cli import app as manifest_app
+from tools.presets_cli import presets_command
 from tools.score.cli import score_app
 from tools.synth.cli import app as synth_app
 
@@ -18,16 +21,12 @@ app = typer.Typer(
     add_completion=False,
 )
 
-# Sub-commands (one line each; keep this list sorted by name).
-from tools.label_cli import label_command  # noqa: E402
-from tools.manifest_cli import app as manifest_app  # noqa: E402
-from tools.presets_cli import presets_command  # noqa: E402
-
-app.command("label")(label_command)
-app.add_typer(manifest_app, name="manifest")
+# Sub-commands, one line each, sorted by name.
 app.command("audit")(audit)
 app.add_typer(cache_app, name="cache")
 app.add_typer(export_app, name="export")
+app.command("label")(label_command)
+app.add_typer(manifest_app, name="manifest")
 app.command("presets")(presets_command)
 app.add_typer(score_app, name="score")
 app.add_typer(synth_app, name="synth")

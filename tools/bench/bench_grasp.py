@@ -55,7 +55,7 @@ GRIPPER_WIDTH = 0.05
 FINGER_WIDTH = 0.01
 FINGER_HEIGHT = 0.02
 
-# Dex-Net's sampler defaults: gqcnn cfg/examples/antipodal_grasp_sampling.yaml (= REFERENCE.md section 5).
+# Dex-Net's sampler defaults: gqcnn cfg/examples/antipodal_grasp_sampling.yaml (see docs/grasps.md).
 DEXNET = dict(
     gripper_width=0.05,
     friction_coef=MU,

@@ -7,6 +7,16 @@ import time
 import warnings
 from pathlib import Path
 
+# Ray Data hands each stage actor its context and transformer through the object store, and Ray 2.61's
+# driver logs one error line per run for an actor so created that may restart ("... has constructor
+# arguments in the object store and max_restarts > 0", ray-project/ray#57733; Ray Data keeps those objects
+# alive, so the restart works). The C++ log level is the one switch for it that is not deprecated (setting
+# max_restarts through map_batches is). It is raised in the driver only: os.putenv reaches the driver's C++
+# logger but not os.environ, from which Ray starts its node processes, so the raylet, GCS and workers keep
+# their levels and log files. A RAY_BACKEND_LOG_LEVEL the user set wins.
+BACKEND_LOG_LEVEL_ENV = "RAY_BACKEND_LOG_LEVEL"
+DRIVER_BACKEND_LOG_LEVEL = "fatal"
+
 LOOPBACK_ENV = {
     "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # node IP 127.0.0.1, listen on loopback only
     "RAY_USAGE_STATS_ENABLED": "0",
@@ -18,6 +28,12 @@ def loopback_env() -> None:
     for key, value in LOOPBACK_ENV.items():
         os.environ.setdefault(key, value)
     os.environ.setdefault("RAY_DATA_LOGGING_CONFIG", str(Path(__file__).with_name("ray_data_logging.yaml")))
+
+
+def quiet_driver_log() -> None:
+    """Only fatal C++ log lines from this process (see DRIVER_BACKEND_LOG_LEVEL); call before ray.init."""
+    if BACKEND_LOG_LEVEL_ENV not in os.environ:
+        os.putenv(BACKEND_LOG_LEVEL_ENV, DRIVER_BACKEND_LOG_LEVEL)
 
 
 def connect(address: str = "", num_cpus: int | None = None) -> float:
@@ -32,6 +48,7 @@ def connect(address: str = "", num_cpus: int | None = None) -> float:
         quiet_ray_data()
         return 0.0
     start = time.perf_counter()
+    quiet_driver_log()
     address = address or os.environ.get("RAY_ADDRESS", "")
     common = {"include_dashboard": False, "log_to_driver": False, "logging_level": "WARNING"}
     if address:

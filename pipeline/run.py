@@ -1,27 +1,33 @@
-"""`oval label`: the whole run from a manifest to records, resumable after any kill."""
+"""`oval label`: the whole run from a manifest to records, resumable after any kill.
+
+`label` checks what it can before Ray starts (OUT, the manifest, the backends, --resume's backends), takes
+OUT's lock, then runs the steps: clear temp shards and find what is left to do -> start or join Ray ->
+start the run's grounder actor -> stream the Ray Data plan's record batches into shards under a progress
+bar -> stop the grounder -> write run.json from the records on disk (pipeline/summary.py).
+"""
 
 from __future__ import annotations
 
 import copy
 import fcntl
 import re
-import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
-from datetime import UTC, datetime
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-from tqdm import tqdm
 
 from manifests.io import read_manifest
 from pipeline.build import backend_specs, grounder_options, uses_grounder, validate_backends
 from pipeline.config import RunConfig, redacted, with_absolute_paths
+from pipeline.progress import record_bar
 from pipeline.records import finalize
-from pipeline.summary import git_revision, package_versions, record_stats
+from pipeline.summary import RunReport, run_summary
 from stages.base import Resources
+from stages.ground.base import Grounder
 from storage.errors import RunError, SpecError
 from storage.run_folder import LOCK_FILE, RunFolder, load_run_json, write_run_json, write_shard, written_keys
 
@@ -94,6 +100,18 @@ def run_lock(out: Path) -> Iterator[None]:
         yield
 
 
+@dataclass
+class LabelRun:
+    """One `oval label` after its checks: what the steps below read, and the report they fill in."""
+
+    out: Path
+    config: RunConfig
+    resources: dict[str, Resources]  # per stage, from the built backends
+    todo: pa.Table  # the manifest rows (with only their tasks) that have no record yet
+    show_progress: bool
+    report: RunReport
+
+
 def label(
     manifest_path: str | Path,
     out: str | Path,
@@ -113,78 +131,91 @@ def label(
         check_same_backends(out, config)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
-        return _label(manifest_path, out, config, resume, progress, items, resources)
+        run = LabelRun(
+            out=out,
+            config=config,
+            resources=resources,
+            todo=items_to_label(out, items, resume),
+            show_progress=config.run.progress if progress is None else progress,
+            report=RunReport(
+                out=out,
+                manifest=Path(manifest_path).resolve(),
+                resumed=resume,
+                backends=backend_specs(config),
+                config=redacted(config),
+            ),
+        )
+        run.report.clock.ready(start_ray(config))
+        with backend_errors_as_usage_errors(), run_grounder(run) as grounder:
+            write_records(run, grounder)
+        return finish(run)
 
 
-def _label(
-    manifest_path: str | Path,
-    out: Path,
-    config: RunConfig,
-    resume: bool,
-    progress: bool | None,
-    items: pa.Table,
-    resources: dict[str, Resources],
-) -> dict[str, Any]:
+def items_to_label(out: Path, items: pa.Table, resume: bool) -> pa.Table:
+    """Clear a killed run's temp shards; the manifest rows (and tasks) without a record yet."""
     RunFolder(out).remove_temp_files()
-    todo = remaining_items(items, written_keys(out) if resume else set())
-    n_records = sum(len(t) for t in todo.column("tasks").to_pylist())
+    return remaining_items(items, written_keys(out) if resume else set())
 
-    from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
-    from pipeline.plan import build_dataset, record_batches
-    from pipeline.ray_runtime import cluster_info, connect
 
-    started = datetime.now(UTC)
-    t0 = time.perf_counter()
-    ray_s = connect(config.run.ray_address, config.run.workers)
-    t1 = time.perf_counter()
-    written = 0
-    show = config.run.progress if progress is None else progress
-    # One grounder per run, in front of the prompt store: every worker asks it through a proxy.
-    actor = None
-    usage: dict[str, Any] = {}
+def start_ray(config: RunConfig) -> float:
+    """Join the configured Ray or start a local one; returns the seconds it took."""
+    from pipeline.ray_runtime import connect
+
+    return connect(config.run.ray_address, config.run.workers)
+
+
+@contextmanager
+def backend_errors_as_usage_errors() -> Iterator[None]:
+    """A backend that cannot be built inside a Ray actor (e.g. a checkpoint that cannot load) becomes one
+    clear SpecError line, not Ray's traceback."""
     try:
-        if uses_grounder(config) and len(todo):
-            actor = start_grounder_actor(uuid.uuid4().hex[:12], config.grounding.backend, grounder_options(config, out))
-        with tqdm(total=n_records, desc="labelling", unit="rec", disable=not show, dynamic_ncols=True) as bar:
-            if len(todo):
-                grounder = RemoteGrounder(actor) if actor is not None else None
-                for batch in record_batches(build_dataset(todo, config, out, resources, grounder)):
-                    if len(batch):
-                        write_shard(out, finalize(batch))
-                        written += len(batch)
-                        bar.update(len(batch))
+        yield
     except Exception as exc:
         cause = usage_error_in(exc)
         if cause is not None:
-            # e.g. a checkpoint that cannot load inside a Ray actor: one clear line, not Ray's traceback.
             raise SpecError(str(cause)) from None
         raise
+
+
+@contextmanager
+def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
+    """One grounder per run, in front of the prompt store: every worker asks it through a proxy. Yields that
+    proxy (None when no stage grounds or nothing is left to do); its usage counters go into the report."""
+    if not (uses_grounder(run.config) and len(run.todo)):
+        yield None
+        return
+    from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
+
+    options = grounder_options(run.config, run.out)
+    actor = start_grounder_actor(uuid.uuid4().hex[:12], run.config.grounding.backend, options)
+    try:
+        yield RemoteGrounder(actor)
     finally:
-        if actor is not None:
-            usage = stop_grounder_actor(actor)
-    wall = time.perf_counter() - t1
-    summary = {
-        "out": str(out),
-        "manifest": str(Path(manifest_path).resolve()),
-        "started": started.isoformat(),
-        "finished": datetime.now(UTC).isoformat(),
-        "resumed": resume,
-        "ray_startup_s": round(ray_s, 3),
-        "ray": cluster_info(),
-        "setup_s": round(t1 - t0, 3),
-        "this_run": {
-            "records_written": written,
-            "items_processed": len(todo),
-            "wall_s": round(wall, 3),
-            "items_per_s": round(len(todo) / wall, 3) if wall > 0 else 0.0,
-            "records_per_s": round(written / wall, 3) if wall > 0 else 0.0,
-        },
-        "records": record_stats(out),
-        "grounding_usage": usage,
-        "backends": backend_specs(config),
-        "config": redacted(config),
-        "versions": package_versions(),
-        "git_revision": git_revision(),
-    }
-    write_run_json(out, summary)
+        run.report.grounding_usage = stop_grounder_actor(actor)
+
+
+def write_records(run: LabelRun, grounder: Grounder | None) -> None:
+    """Stream the plan's record batches into shards under a progress bar, counting into the report."""
+    from pipeline.plan import build_dataset, record_batches
+
+    run.report.items_processed = len(run.todo)
+    total = sum(len(t) for t in run.todo.column("tasks").to_pylist())
+    with record_bar(total, run.show_progress) as advance:
+        if not len(run.todo):
+            return
+        for batch in record_batches(build_dataset(run.todo, run.config, run.out, run.resources, grounder)):
+            if len(batch):
+                write_shard(run.out, finalize(batch))
+                run.report.records_written += len(batch)
+                advance(len(batch))
+
+
+def finish(run: LabelRun) -> dict[str, Any]:
+    """The run's summary, from the report and the records on disk, written to run.json."""
+    from pipeline.ray_runtime import cluster_info
+
+    run.report.clock.stop()
+    run.report.ray = cluster_info()
+    summary = run_summary(run.report)
+    write_run_json(run.out, summary)
     return summary

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import platform
 import subprocess
+import time
 from collections import Counter
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -12,7 +15,7 @@ from typing import Any
 import pyarrow.compute as pc
 
 from schemas.record import STAGES
-from schemas.status import Status
+from schemas.status import FAILED, Status
 from storage.run_folder import read_records
 
 _PACKAGES = ("oval-prompt", "ray", "pyarrow", "numpy", "torch", "transformers", "opencv-python-headless", "open3d")
@@ -68,8 +71,87 @@ def record_stats(out: Path) -> dict[str, Any]:
     }
 
 
-def all_ok(stats: dict[str, Any]) -> bool:
-    return set(stats["by_status"]) <= {Status.OK.value}
+def exit_code(stats: dict[str, Any], strict: bool = False) -> int:
+    """`oval label`'s exit code for a run that completed: 1 when a record failed (FAILED: bad_input,
+    llm_error, error), or with `strict` when any record is not ok; else 0."""
+    statuses = set(stats["by_status"])
+    if strict:
+        return 0 if statuses <= {Status.OK.value} else 1
+    return 1 if statuses & {s.value for s in FAILED} else 0
+
+
+class RunClock:
+    """When the run started, how long setting up (Ray) took, and how long the labelling itself took."""
+
+    def __init__(self) -> None:
+        self.started = datetime.now(UTC)
+        self._t0 = time.perf_counter()
+        self._ready: float | None = None
+        self.ray_startup_s = 0.0
+        self.finished: datetime | None = None
+        self._end: float | None = None
+
+    def ready(self, ray_startup_s: float) -> None:
+        """Ray is up (it took `ray_startup_s`, 0 when it was already running): the labelling starts."""
+        self.ray_startup_s = ray_startup_s
+        self._ready = time.perf_counter()
+
+    def stop(self) -> None:
+        self._end = time.perf_counter()
+        self.finished = datetime.now(UTC)
+
+    @property
+    def setup_s(self) -> float:
+        return (self._ready or self._t0) - self._t0
+
+    @property
+    def wall_s(self) -> float:
+        ready = self._ready or self._t0
+        return (self._end or ready) - ready
+
+
+@dataclass
+class RunReport:
+    """What run.json says about this run beyond the records on disk; the run fills it in as it goes."""
+
+    out: Path
+    manifest: Path
+    resumed: bool
+    backends: dict[str, str]
+    config: dict[str, Any]  # the resolved config, secrets redacted
+    clock: RunClock = field(default_factory=RunClock)
+    ray: dict[str, Any] = field(default_factory=dict)  # which Ray ran it (address, nodes, CPUs)
+    records_written: int = 0
+    items_processed: int = 0
+    grounding_usage: dict[str, Any] = field(default_factory=dict)
+
+
+def run_summary(report: RunReport) -> dict[str, Any]:
+    """The run's summary (run.json): this run's counts and times, and the stats of every record in OUT."""
+    clock, wall = report.clock, report.clock.wall_s
+    return {
+        "out": str(report.out),
+        "manifest": str(report.manifest),
+        "started": clock.started.isoformat(),
+        "finished": (clock.finished or datetime.now(UTC)).isoformat(),
+        "resumed": report.resumed,
+        "ray_startup_s": round(clock.ray_startup_s, 3),
+        "ray": report.ray,
+        "setup_s": round(clock.setup_s, 3),
+        "this_run": {
+            "records_written": report.records_written,
+            "items_processed": report.items_processed,
+            "wall_s": round(wall, 3),
+            "items_per_s": round(report.items_processed / wall, 3) if wall > 0 else 0.0,
+            "records_per_s": round(report.records_written / wall, 3) if wall > 0 else 0.0,
+        },
+        "records": record_stats(report.out),
+        "grounding_usage": report.grounding_usage,
+        "backends": report.backends,
+        "config": report.config,
+        "versions": package_versions(),
+        "git_revision": git_revision(),
+    }
 
 
 def format_summary(summary: dict[str, Any]) -> str:

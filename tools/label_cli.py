@@ -9,7 +9,7 @@ import typer
 
 from pipeline.config import load_config
 from pipeline.run import label
-from pipeline.summary import all_ok, format_summary
+from pipeline.summary import exit_code, format_summary
 from storage.errors import RunError
 from tools.errors import usage_errors
 
@@ -53,11 +53,20 @@ def label_command(
     max_reprompts: Annotated[int | None, typer.Option(help="Re-prompt rounds when a part gives no mask.")] = None,
     grasp: Annotated[str | None, typer.Option(help="Grasp planner: antipodal | none.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    strict: Annotated[
+        bool, typer.Option("--strict", help="Exit 1 when any record is not ok (no_object, no_grasp, ... too).")
+    ] = False,
 ) -> None:
     """Label every (item, task) of MANIFEST into OUT/records/*.parquet.
 
-    Exit code 0 when every record is ok, 1 when some are not (they are in the records with status and
-    error), 2 for a usage or input error.
+    Exit codes (every record in OUT counts, resumed ones too):
+
+      0  the run completed and no record has status error, llm_error or bad_input
+
+      1  some record has one of those (the run went on; see its status and error);
+         with --strict, some record is not ok (no_object, no_part, no_grasp, ...)
+
+      2  a usage or input error (named on stderr)
 
     Examples:
 
@@ -66,6 +75,8 @@ def label_command(
       oval label umd.parquet -o out/ --preset oval-prompt --workers 4
 
       oval label umd.parquet -o out/ --resume
+
+      oval label umd.parquet -o out/ --strict
     """
     flags = dict(
         workers=workers, limit=limit, batch_size=batch_size, ray_address=ray_address, detector=detector,
@@ -80,4 +91,4 @@ def label_command(
         cfg = load_config(config, _overrides(**flags), base=base)
         summary = label(manifest, out, cfg, resume=resume, progress=progress)
     typer.echo(format_summary(summary))
-    raise typer.Exit(0 if all_ok(summary["records"]) else 1)
+    raise typer.Exit(exit_code(summary["records"], strict=strict))

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from cache.store import PromptStore, StoreError
+from cache.store import PromptStore, StoreError, StoreReader
 from cache.table import TableExportError, table_toml
 
 cache_app = typer.Typer(
@@ -23,6 +23,19 @@ StoreOpt = Annotated[Path, typer.Option(
 )]
 
 
+def _fail(exc: Exception) -> typer.Exit:
+    typer.echo(f"error: {exc}", err=True)
+    return typer.Exit(2)
+
+
+def _reader(path: Path) -> StoreReader:
+    """The store, read-only (stats, export and table never write to it)."""
+    try:
+        return StoreReader(_store_dir(path))
+    except StoreError as exc:
+        raise _fail(exc) from None
+
+
 def _store_dir(path: Path, must_exist: bool = True) -> Path:
     if (path / "prompt-store").is_dir():
         path = path / "prompt-store"
@@ -35,8 +48,10 @@ def _store_dir(path: Path, must_exist: bool = True) -> Path:
 @cache_app.command("stats")
 def stats(store: StoreOpt, as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
     """How many answers the store holds, by prompt kind and model, and their tokens."""
-    s = PromptStore(_store_dir(store))
-    st = s.stats()
+    try:
+        st = _reader(store).stats()
+    except StoreError as exc:
+        raise _fail(exc) from None
     if as_json:
         typer.echo(json.dumps(st, indent=2, sort_keys=True))
         return
@@ -52,7 +67,10 @@ def stats(store: StoreOpt, as_json: Annotated[bool, typer.Option("--json", help=
 @cache_app.command("export")
 def export(file: Annotated[Path, typer.Argument(help="JSONL file to write.")], store: StoreOpt) -> None:
     """Write every entry as one JSON line (sorted by key)."""
-    n = PromptStore(_store_dir(store)).export_jsonl(file)
+    try:
+        n = _reader(store).export_jsonl(file)
+    except StoreError as exc:
+        raise _fail(exc) from None
     typer.echo(f"exported {n} entries to {file}")
 
 
@@ -61,14 +79,27 @@ def import_(
     file: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="JSONL from `oval cache export`.")],
     store: StoreOpt,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace entries the store has.")] = False,
+    skip_bad: Annotated[bool, typer.Option(
+        "--skip-bad", help="Import the good lines and report the bad ones (default: a bad line imports nothing).",
+    )] = False,
 ) -> None:
-    """Add entries from a JSONL export; every line is checked (its key must be its request's digest)."""
+    """Add entries from a JSONL export. Every field of every line is checked (types, sizes, the key is its
+    request's digest); a bad line is reported with its line number and nothing is imported, unless
+    --skip-bad."""
+    bad: list[str] = []
+
+    def report(message: str) -> None:
+        bad.append(message)
+        typer.echo(f"skipped {message}", err=True)
+
     try:
-        added, skipped = PromptStore(_store_dir(store, must_exist=False)).import_jsonl(file, overwrite)
+        added, skipped = PromptStore(_store_dir(store, must_exist=False)).import_jsonl(
+            file, overwrite, on_bad=report if skip_bad else None
+        )
     except StoreError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    typer.echo(f"imported {added} entries, skipped {skipped} already present")
+        raise _fail(exc) from None
+    typer.echo(f"imported {added} entries, skipped {skipped} already present"
+               + (f" and {len(bad)} bad lines" if bad else ""))
 
 
 @cache_app.command("clear")
@@ -77,7 +108,10 @@ def clear(store: StoreOpt, yes: Annotated[bool, typer.Option("--yes", "-y", help
     path = _store_dir(store)
     if not yes and not typer.confirm(f"delete every entry in {path}?"):
         raise typer.Exit(1)
-    n = PromptStore(path).clear()
+    try:
+        n = PromptStore(path).clear()
+    except StoreError as exc:
+        raise _fail(exc) from None
     typer.echo(f"cleared {n} entries")
 
 
@@ -88,10 +122,9 @@ def table(
     model: Annotated[str | None, typer.Option("--model", help="Which model (when the store holds several).")] = None,
 ) -> None:
     """Write the store's decisions as a grounding table; replay it with `--grounding table:FILE`."""
-    entries = list(PromptStore(_store_dir(store)).entries())
     try:
-        text, counts = table_toml(entries, model)
-    except TableExportError as exc:
+        text, counts = table_toml(list(_reader(store).entries()), model)
+    except (TableExportError, StoreError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     output.write_text(text, encoding="utf-8")

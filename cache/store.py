@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import os
+import sqlite3
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +29,30 @@ import diskcache
 ENTRY_VERSION = 1
 REQUEST_KEYS = ("model", "messages", "params", "response_format", "template_version")
 KINDS = ("objects", "part", "alternatives")
+DB_FILE = "cache.db"  # diskcache's database inside a store directory
+
+# Sizes an entry may have (import checks them; the grounder never stores more).
+MAX_NAMES = 64
+MAX_NAME_CHARS = 200
+MAX_ANSWER_BYTES = 64 * 1024
+MAX_REASON_BYTES = 4 * 1024
+MAX_TEXT_CHARS = 64 * 1024  # a prompt message, the model name, a question's task or object
+MAX_ENTRY_BYTES = 1024 * 1024  # one entry's JSON text (a store row or an import line)
+
+# The only diskcache modes a store row may have: text or bytes. MODE_PICKLE is refused (never unpickled).
+_SAFE_MODES = (diskcache.core.MODE_RAW, diskcache.core.MODE_BINARY, diskcache.core.MODE_TEXT)
+# Every diskcache setting, pinned: a store's own Settings table cannot choose pragmas or Disk attributes.
+_SETTINGS = {**diskcache.core.DEFAULT_SETTINGS, "eviction_policy": "none", "size_limit": 2**62}
+_KNOWN_SETTINGS = set(diskcache.core.DEFAULT_SETTINGS) | set(diskcache.core.METADATA)
 
 
 class StoreError(ValueError):
     """A store entry or an import line is malformed; the message says where."""
+
+
+class UnsafeStoreError(StoreError):
+    """A store holds rows oval never writes (pickles, files outside the store, unknown settings): it was
+    made by something else, and is refused before any of it is read."""
 
 
 def canonical_json(obj: Any) -> str:
@@ -56,83 +79,287 @@ def make_request(model: str, messages: list[dict[str, str]], params: dict[str, A
     }
 
 
+def _text(where: str, field: str, value: Any, max_chars: int = MAX_TEXT_CHARS, max_bytes: int | None = None) -> str:
+    if not isinstance(value, str):
+        raise StoreError(f"{where}: {field} is {type(value).__name__}, not text")
+    if len(value) > max_chars:
+        raise StoreError(f"{where}: {field} has {len(value)} characters (at most {max_chars})")
+    if max_bytes is not None and len(value.encode("utf-8", "surrogatepass")) > max_bytes:
+        raise StoreError(f"{where}: {field} is over {max_bytes // 1024} KiB")
+    return value
+
+
+def _names(where: str, field: str, value: Any) -> list[str]:
+    if not isinstance(value, list):
+        raise StoreError(f"{where}: {field} is {type(value).__name__}, not a list")
+    if len(value) > MAX_NAMES:
+        raise StoreError(f"{where}: {field} has {len(value)} names (at most {MAX_NAMES})")
+    for i, name in enumerate(value):
+        _text(where, f"{field}[{i}]", name, MAX_NAME_CHARS)
+    return value
+
+
+def _number(where: str, field: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
+        raise StoreError(f"{where}: {field} = {value!r} is not a number >= 0")
+
+
+def check_parsed(parsed: Any, where: str) -> dict[str, Any]:
+    """An entry's `parsed`: names (<= 64, each <= 200 characters) and a reason (text, <= 4 KiB)."""
+    if not isinstance(parsed, dict):
+        raise StoreError(f"{where}: 'parsed' is not an object")
+    if set(parsed) - {"names", "reason"}:
+        raise StoreError(f"{where}: 'parsed' has unknown fields {sorted(set(parsed) - {'names', 'reason'})}")
+    if "names" not in parsed:
+        raise StoreError(f"{where}: 'parsed' has no list 'names'")
+    _names(where, "parsed.names", parsed["names"])
+    _text(where, "parsed.reason", parsed.get("reason", ""), MAX_REASON_BYTES, MAX_REASON_BYTES)
+    return parsed
+
+
+def _check_request(request: Any, where: str) -> None:
+    if not isinstance(request, dict):
+        raise StoreError(f"{where}: 'request' is not an object")
+    _text(where, "request.model", request.get("model"), MAX_NAME_CHARS)
+    messages = request.get("messages")
+    if not isinstance(messages, list) or not 1 <= len(messages) <= 8:
+        raise StoreError(f"{where}: request.messages is not a list of 1 to 8 messages")
+    for i, m in enumerate(messages):
+        if not isinstance(m, dict) or set(m) != {"role", "content"}:
+            raise StoreError(f"{where}: request.messages[{i}] is not {{role, content}}")
+        _text(where, f"request.messages[{i}].role", m["role"], 16)
+        _text(where, f"request.messages[{i}].content", m["content"])
+    params = request.get("params")
+    if not isinstance(params, dict) or not all(
+        isinstance(k, str) and (v is None or isinstance(v, bool | int | float | str)) for k, v in params.items()
+    ):
+        raise StoreError(f"{where}: request.params is not an object of plain values")
+    if request.get("response_format") is not None and not isinstance(request["response_format"], dict):
+        raise StoreError(f"{where}: request.response_format is not an object")
+    _text(where, "request.template_version", request.get("template_version"), MAX_NAME_CHARS)
+
+
+def _check_question(kind: str, question: Any, where: str) -> None:
+    want = {"objects": {"task", "objects"}, "part": {"task", "object"},
+            "alternatives": {"task", "object", "tried"}}[kind]
+    if not isinstance(question, dict) or set(question) != want:
+        raise StoreError(f"{where}: a {kind} entry's 'question' must have exactly {sorted(want)}")
+    _text(where, "question.task", question["task"], MAX_NAME_CHARS)
+    if "objects" in question:
+        _names(where, "question.objects", question["objects"])
+    if "object" in question:
+        _text(where, "question.object", question["object"], MAX_NAME_CHARS)
+    if "tried" in question:
+        _names(where, "question.tried", question["tried"])
+
+
+_ENTRY_FIELDS = {"v", "key", "request", "kind", "question", "answer", "parsed", "usage", "time", "seconds",
+                 "followup"}
+
+
 def validate_entry(entry: Any, where: str) -> dict[str, Any]:
-    """Check an entry's shape and that its key is the digest of its request."""
+    """Check every field's type and size, and that the key is the digest of the request."""
     if not isinstance(entry, dict):
         raise StoreError(f"{where}: entry is not a JSON object")
     for k in ("key", "request", "kind", "question", "answer", "parsed"):
         if k not in entry:
             raise StoreError(f"{where}: entry has no {k!r}")
+    unknown = set(entry) - _ENTRY_FIELDS
+    if unknown:
+        raise StoreError(f"{where}: entry has unknown fields {sorted(unknown)}")
     if entry["kind"] not in KINDS:
-        raise StoreError(f"{where}: kind {entry['kind']!r} is not one of {KINDS}")
-    if not isinstance(entry["request"], dict):
-        raise StoreError(f"{where}: 'request' is not an object")
+        raise StoreError(f"{where}: kind {str(entry['kind'])[:40]!r} is not one of {KINDS}")
+    if "v" in entry and entry["v"] != ENTRY_VERSION:
+        raise StoreError(f"{where}: entry version {str(entry['v'])[:20]!r} is not {ENTRY_VERSION}")
+    _check_request(entry["request"], where)
     try:
         key = request_key(entry["request"])
     except (TypeError, ValueError) as exc:
         raise StoreError(f"{where}: request cannot be keyed: {exc}") from exc
     if key != entry["key"]:
         raise StoreError(f"{where}: key {str(entry['key'])[:16]}... is not the digest of its request")
-    parsed = entry["parsed"]
-    if not isinstance(parsed, dict) or not isinstance(parsed.get("names"), list):
-        raise StoreError(f"{where}: 'parsed' has no list 'names'")
-    if not isinstance(entry["answer"], str):
-        raise StoreError(f"{where}: 'answer' is not text")
+    _check_question(entry["kind"], entry["question"], where)
+    _text(where, "'answer'", entry["answer"], MAX_ANSWER_BYTES, MAX_ANSWER_BYTES)
+    check_parsed(entry["parsed"], where)
+    usage = entry.get("usage", {})
+    if not isinstance(usage, dict) or len(usage) > 8:
+        raise StoreError(f"{where}: 'usage' is not an object of token counts")
+    for k, v in usage.items():
+        if not isinstance(v, int):
+            raise StoreError(f"{where}: usage.{str(k)[:40]} = {str(v)[:40]!r} is not an integer")
+        _number(where, f"usage.{k}", v)
+    for k in ("time", "seconds"):
+        if k in entry:
+            _number(where, k, entry[k])
+    if not isinstance(entry.get("followup", False), bool):
+        raise StoreError(f"{where}: 'followup' is not true or false")
     return entry
 
 
-class PromptStore:
-    """A directory of accepted answers. Open one per process; it is safe across threads and processes."""
+# ---- reading rows safely ------------------------------------------------------------------------------
 
-    def __init__(self, path: str | Path, timeout_s: float = 60.0):
-        self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
-        # eviction off: a store is a record of decisions, not a best-effort cache.
-        self._cache = diskcache.Cache(str(self.path), timeout=timeout_s, eviction_policy="none",
-                                      size_limit=2**62)
+def _inside(directory: str, filename: Any) -> str:
+    """The path of a row's value file, which must lie inside the store (a crafted row could name any file)."""
+    if not isinstance(filename, str) or os.path.isabs(filename) or ".." in Path(filename).parts:
+        raise UnsafeStoreError(f"prompt store {directory}: a row names the file {str(filename)[:80]!r} outside "
+                               "the store; refusing a store oval did not write")
+    return os.path.join(directory, filename)
 
-    def __len__(self) -> int:
-        return len(self._cache)
 
-    def __contains__(self, key: str) -> bool:
-        return key in self._cache
+def _unsafe_mode(directory: str, mode: Any) -> UnsafeStoreError:
+    what = "a pickle" if mode == diskcache.core.MODE_PICKLE else f"diskcache mode {mode!r}"
+    return UnsafeStoreError(
+        f"prompt store {directory}: a row is stored as {what}, never read (oval stores only JSON text, and "
+        "unpickling would run code): this store was not written by oval; refusing it"
+    )
+
+
+def read_value(directory: str, mode: Any, filename: Any, value: Any) -> str | bytes:
+    """A row's value, for text and bytes rows only; a pickle row is refused, never loaded."""
+    if mode not in _SAFE_MODES:
+        raise _unsafe_mode(directory, mode)
+    if mode == diskcache.core.MODE_RAW:
+        if isinstance(value, bytes | memoryview):
+            value = bytes(value)
+        if not isinstance(value, str | bytes):
+            raise StoreError(f"prompt store {directory}: a row's value is {type(value).__name__}, not text")
+        if len(value) > MAX_ENTRY_BYTES:
+            raise StoreError(f"prompt store {directory}: a row's value is over {MAX_ENTRY_BYTES} bytes")
+        return value
+    path = _inside(directory, filename)
+    with open(path, "rb") as fh:
+        data = fh.read(MAX_ENTRY_BYTES + 1)
+    if len(data) > MAX_ENTRY_BYTES:
+        raise StoreError(f"prompt store {directory}: a row's value file is over {MAX_ENTRY_BYTES} bytes")
+    return data.decode("utf-8") if mode == diskcache.core.MODE_TEXT else data
+
+
+def check_store_files(path: Path) -> None:
+    """Refuse a store whose database holds anything oval never writes, before diskcache reads any of it:
+    pickled keys or values, value files outside the store, settings diskcache does not have."""
+    db = path / DB_FILE
+    if not db.is_file():
+        return
+    con = _connect_ro(db)
+    try:
+        tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if "Settings" in tables:
+            for (key,) in con.execute("SELECT key FROM Settings"):
+                if key not in _KNOWN_SETTINGS:
+                    raise UnsafeStoreError(f"prompt store {path}: unknown setting {str(key)[:60]!r} in {DB_FILE}; "
+                                           "refusing a store oval did not write")
+        if "Cache" in tables:
+            bad = con.execute(
+                "SELECT raw, mode FROM Cache WHERE raw IS NOT 1 OR typeof(key) != 'text' OR mode NOT IN (?, ?, ?) "
+                "LIMIT 1", _SAFE_MODES,
+            ).fetchone()
+            if bad is not None:
+                if bad[0] != 1:
+                    raise UnsafeStoreError(f"prompt store {path}: a row's key is not text (a pickled key is never "
+                                           "read): this store was not written by oval; refusing it")
+                raise _unsafe_mode(str(path), bad[1])
+            for (filename,) in con.execute("SELECT filename FROM Cache WHERE filename IS NOT NULL"):
+                _inside(str(path), filename)
+    except sqlite3.DatabaseError as exc:
+        raise StoreError(f"prompt store {path}: {DB_FILE} is not a readable store ({exc})") from None
+    finally:
+        con.close()
+
+
+def _connect_ro(db: Path) -> sqlite3.Connection:
+    """Read-only. Without a live write-ahead log the file is opened `immutable` too, so that SQLite creates
+    no -wal/-shm files beside it; with one (a writer is at work), plain `mode=ro` reads the log."""
+    live = db.with_name(db.name + "-wal").exists()
+    try:
+        return sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro{'' if live else '&immutable=1'}", uri=True,
+                               timeout=60.0)
+    except sqlite3.Error as exc:
+        raise StoreError(f"prompt store {db.parent}: cannot open {DB_FILE} read-only ({exc})") from None
+
+
+class SafeDisk(diskcache.Disk):
+    """diskcache serialisation for text keys and text/bytes values only: nothing is ever pickled or
+    unpickled. A pickle row (diskcache MODE_PICKLE) or a pickled key is an UnsafeStoreError naming the store."""
+
+    def __init__(self, directory: str, min_file_size: int = 0, pickle_protocol: int = 0):
+        super().__init__(directory, min_file_size=min_file_size, pickle_protocol=0)
+
+    def put(self, key: Any) -> tuple[Any, bool]:
+        if type(key) is not str:
+            raise StoreError(f"prompt store {self._directory}: keys are text, got {type(key).__name__}")
+        return key, True
+
+    def get(self, key: Any, raw: bool) -> Any:
+        if not raw or not isinstance(key, str):
+            raise UnsafeStoreError(f"prompt store {self._directory}: a row's key is not text (a pickled key is "
+                                   "never read): this store was not written by oval; refusing it")
+        return key
+
+    def store(self, value: Any, read: bool, key: Any = diskcache.core.UNKNOWN) -> tuple:
+        if read or type(value) not in (str, bytes):
+            raise StoreError(f"prompt store {self._directory}: values are text or bytes, "
+                             f"got {type(value).__name__}")
+        return super().store(value, read, key)
+
+    def fetch(self, mode: int, filename: str | None, value: Any, read: bool) -> Any:
+        if read:
+            raise StoreError("prompt store values are not read as files")
+        return read_value(self._directory, mode, filename, value)
+
+    def remove(self, file_path: str) -> None:
+        try:
+            _inside(self._directory, file_path)
+        except UnsafeStoreError:
+            return  # a crafted row's file outside the store is never deleted
+        super().remove(file_path)
+
+
+# ---- the store ----------------------------------------------------------------------------------------
+
+class _Entries:
+    """Entry logic over raw rows (`_raw(key)`, `_keys()`), shared by the store and its read-only view."""
+
+    path: Path
+
+    def _raw(self, key: str) -> str | bytes | None:
+        raise NotImplementedError
+
+    def _keys(self) -> list[str]:
+        raise NotImplementedError
+
+    def _volume(self) -> int:
+        raise NotImplementedError
 
     def get(self, key: str, verify: bool = False) -> dict[str, Any] | None:
-        """The entry, or None. A damaged entry is a miss (asked again, rewritten). `verify` also
-        recomputes the key from the entry's request (import and export always do)."""
-        raw = self._cache.get(key)
+        """The entry, or None when there is none or its row is damaged (not JSON, another key: a miss,
+        asked again and rewritten). An entry with the right key and malformed fields is a StoreError, as
+        is a row oval never writes (UnsafeStoreError). `verify` checks every field (import and export do)."""
+        raw = self._raw(key)
         if raw is None:
             return None
+        where = f"prompt store {self.path} key {key[:16]}"
         try:
             entry = json.loads(raw)
-            if entry.get("key") != key:
-                return None
-            if verify:
-                return validate_entry(entry, f"{self.path} key {key[:16]}")
-            return entry if isinstance(entry.get("parsed", {}).get("names"), list) else None
-        except (ValueError, AttributeError, StoreError):
+        except ValueError:
             return None
-
-    def put(self, entry: dict[str, Any]) -> None:
-        entry = validate_entry(entry, "new entry")
-        self._cache.set(entry["key"], canonical_json(entry), retry=True)
+        if not isinstance(entry, dict) or entry.get("key") != key:
+            return None
+        if verify:
+            try:
+                return validate_entry(entry, where)
+            except UnsafeStoreError:
+                raise
+            except StoreError:
+                return None
+        check_parsed(entry.get("parsed"), where)
+        return entry
 
     def entries(self) -> Iterator[dict[str, Any]]:
-        """Every entry that validates (its key is the digest of its request)."""
-        for key in list(self._cache.iterkeys()):
+        """Every entry that validates (its key is the digest of its request, its fields well formed)."""
+        for key in self._keys():
             e = self.get(key, verify=True)
             if e is not None:
                 yield e
-
-    def clear(self) -> int:
-        n = len(self._cache)
-        self._cache.clear(retry=True)
-        return n
-
-    def close(self) -> None:
-        self._cache.close()
-
-    # -- export / import -------------------------------------------------------------------------------
 
     def export_jsonl(self, path: str | Path) -> int:
         n = 0
@@ -141,28 +368,6 @@ class PromptStore:
                 fh.write(canonical_json(e) + "\n")
                 n += 1
         return n
-
-    def import_jsonl(self, path: str | Path, overwrite: bool = False) -> tuple[int, int]:
-        """(added, skipped). Every line is checked before anything is written; a bad line names itself."""
-        entries = []
-        with open(path, encoding="utf-8") as fh:
-            for lineno, line in enumerate(fh, start=1):
-                if not line.strip():
-                    continue
-                where = f"{path}:{lineno}"
-                try:
-                    obj = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    raise StoreError(f"{where}: not JSON ({exc.msg})") from exc
-                entries.append(validate_entry(obj, where))
-        added = skipped = 0
-        for e in entries:
-            if not overwrite and e["key"] in self._cache:
-                skipped += 1
-                continue
-            self.put(e)
-            added += 1
-        return added, skipped
 
     def stats(self) -> dict[str, Any]:
         kinds = dict.fromkeys(KINDS, 0)
@@ -183,8 +388,135 @@ class PromptStore:
             "prompt_tokens": prompt,
             "completion_tokens": completion,
             "followups": followups,
-            "bytes": int(self._cache.volume()),
+            "bytes": self._volume(),
         }
+
+
+class PromptStore(_Entries):
+    """A directory of accepted answers. Open one per process; it is safe across threads and processes.
+
+    Rows are JSON text only (SafeDisk); a store holding anything else is refused when opened."""
+
+    def __init__(self, path: str | Path, timeout_s: float = 60.0):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        check_store_files(self.path)
+        # eviction off: a store is a record of decisions, not a best-effort cache.
+        self._cache = diskcache.Cache(str(self.path), timeout=timeout_s, disk=SafeDisk, **_SETTINGS)
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._cache
+
+    def _raw(self, key: str) -> str | bytes | None:
+        return self._cache.get(key)
+
+    def _keys(self) -> list[str]:
+        return list(self._cache.iterkeys())
+
+    def _volume(self) -> int:
+        return int(self._cache.volume())
+
+    def put(self, entry: dict[str, Any]) -> None:
+        entry = validate_entry(entry, "new entry")
+        self._cache.set(entry["key"], canonical_json(entry), retry=True)
+
+    def clear(self) -> int:
+        n = len(self._cache)
+        self._cache.clear(retry=True)
+        return n
+
+    def close(self) -> None:
+        self._cache.close()
+
+    def import_jsonl(self, path: str | Path, overwrite: bool = False,
+                     on_bad: Callable[[str], None] | None = None) -> tuple[int, int]:
+        """(added, skipped). Every line is checked before anything is written; a bad line names itself
+        (FILE:LINE: what is wrong). Without `on_bad` a bad line is a StoreError and nothing is imported;
+        with it, each bad line is passed to `on_bad` and the good ones are imported."""
+        entries, bad = [], []
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            lineno = 0
+            while True:
+                line = fh.readline(MAX_ENTRY_BYTES + 1)
+                if not line:
+                    break
+                lineno += 1
+                where = f"{path}:{lineno}"
+                if len(line) > MAX_ENTRY_BYTES and not line.endswith("\n"):
+                    while line and not line.endswith("\n"):  # skip the rest of the over-long line
+                        line = fh.readline(MAX_ENTRY_BYTES)
+                    bad.append(f"{where}: line is over {MAX_ENTRY_BYTES} bytes")
+                    continue
+                if not line.strip():
+                    continue
+                try:
+                    try:
+                        obj = json.loads(line)
+                    except json.JSONDecodeError as exc:
+                        raise StoreError(f"{where}: not JSON ({exc.msg})") from exc
+                    entries.append(validate_entry(obj, where))
+                except StoreError as exc:
+                    bad.append(str(exc))
+        if bad and on_bad is None:
+            more = f" (and {len(bad) - 1} more bad lines)" if len(bad) > 1 else ""
+            raise StoreError(f"{bad[0]}{more}; nothing imported (--skip-bad imports the good lines)")
+        for message in bad:
+            on_bad(message)  # type: ignore[misc]
+        added = skipped = 0
+        for e in entries:
+            if not overwrite and e["key"] in self._cache:
+                skipped += 1
+                continue
+            self.put(e)
+            added += 1
+        return added, skipped
+
+
+class StoreReader(_Entries):
+    """A store opened read-only (sqlite `mode=ro`): never creates or changes a file. For tools that only
+    look (audit, stats, export, table). A missing store is a StoreError."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        db = self.path / DB_FILE
+        if not db.is_file():
+            raise StoreError(f"no prompt store at {self.path} (no {DB_FILE})")
+        check_store_files(self.path)
+        self._con = _connect_ro(db)
+
+    def _raw(self, key: str) -> str | bytes | None:
+        row = self._con.execute("SELECT mode, filename, value FROM Cache WHERE key = ? AND raw = 1",
+                                (key,)).fetchone()
+        if row is None:
+            return None
+        try:
+            return read_value(str(self.path), *row)
+        except OSError:
+            return None  # its file was removed: a miss
+
+    def _keys(self) -> list[str]:
+        keys = []
+        for key, raw in self._con.execute("SELECT key, raw FROM Cache ORDER BY key"):
+            if raw != 1 or not isinstance(key, str):
+                raise UnsafeStoreError(f"prompt store {self.path}: a row's key is not text (a pickled key is "
+                                       "never read): this store was not written by oval; refusing it")
+            keys.append(key)
+        return keys
+
+    def __len__(self) -> int:
+        return int(self._con.execute("SELECT COUNT(*) FROM Cache").fetchone()[0])
+
+    def _volume(self) -> int:
+        pages = self._con.execute("PRAGMA page_count").fetchone()[0]
+        size = self._con.execute("PRAGMA page_size").fetchone()[0]
+        files = self._con.execute("SELECT COALESCE(SUM(size), 0) FROM Cache").fetchone()[0]
+        return int(pages * size + files)
+
+    def close(self) -> None:
+        self._con.close()
 
 
 def new_entry(request: dict[str, Any], kind: str, question: dict[str, Any], answer: str,

@@ -5,7 +5,9 @@ chat completion. The wait honours `retry-after-ms` / `Retry-After` when the serv
 exponential backoff with jitter. Besides `max_retries` per request, a retry budget caps the retries of
 the whole client, so a dead server costs a bounded number of attempts per run, not per item.
 
-Error messages never carry the API key or the base URL.
+A response body is read incrementally and refused past `max_response_bytes` (never held whole), and a
+request past `timeout_s` in all is a timeout even when the server drips bytes. Neither error messages nor
+answers carry the API key or the base URL: an answer that echoes them is scrubbed before anyone reads it.
 """
 
 from __future__ import annotations
@@ -99,6 +101,7 @@ class ChatClient:
         backoff_s: float = 0.5,
         backoff_max_s: float = 30.0,
         max_retry_after_s: float = 120.0,
+        max_response_bytes: int = 256 * 1024,
         transport: httpx.BaseTransport | None = None,
         sleep: Callable[[float], None] = time.sleep,
         rng: Callable[[], float] = random.random,
@@ -107,6 +110,10 @@ class ChatClient:
             raise ValueError("max_concurrency must be >= 1")
         if max_retries < 0:
             raise ValueError("max_retries must be >= 0")
+        if max_response_bytes < 1:
+            raise ValueError("max_response_bytes must be >= 1")
+        self.max_response_bytes = max_response_bytes
+        self.timeout_s = timeout_s
         self._url = base_url.rstrip("/") + "/chat/completions"
         api_key = api_key.strip() if api_key else api_key
         if api_key and any(c.isspace() for c in api_key):
@@ -173,9 +180,13 @@ class ChatClient:
             self.counters[name] += n
 
     def _scrub(self, text: str) -> str:
+        return self.scrub(text)[:500]
+
+    def scrub(self, text: str) -> str:
+        """`text` without the API key and base URL (also in their escaped forms)."""
         for s in self._secrets:
             text = text.replace(s, "***")
-        return text[:500]
+        return text
 
     def _wait(self, attempt: int, server_wait: float | None) -> float:
         if server_wait is not None and server_wait <= self.max_retry_after_s:
@@ -187,28 +198,58 @@ class ChatClient:
         with self._slots:
             self._count("requests")
             try:
-                resp = self._http.post(self._url, content=json.dumps(body).encode())
+                with self._http.stream("POST", self._url, content=json.dumps(body).encode()) as resp:
+                    status = resp.status_code
+                    data = self._read_body(resp)
             except httpx.TimeoutException as exc:
                 raise _Retryable(f"timeout ({type(exc).__name__})") from None
             except httpx.TransportError as exc:
                 raise _Retryable(f"connection error ({type(exc).__name__}: {exc})") from None
-        status = resp.status_code
+        text = data.decode("utf-8", "replace")
         if status in RETRY_STATUS or status >= 500:
-            raise _Retryable(f"HTTP {status}: {resp.text[:200]}", retry_after_s(resp.headers))
+            raise _Retryable(f"HTTP {status}: {text[:200]}", retry_after_s(resp.headers))
         if status >= 400:
-            raise LLMError(f"HTTP {status} (not retried): {self._scrub(resp.text[:300])}")
-        return self._parse(resp)
+            raise LLMError(f"HTTP {status} (not retried): {self._scrub(text[:300])}")
+        return self._parse(data)
 
-    def _parse(self, resp: httpx.Response) -> ChatResult:
+    def _read_body(self, resp: httpx.Response) -> bytes:
+        """The (decoded) body, read in chunks: past max_response_bytes it is an LLMError (not retried: the
+        same question would give as long an answer); past timeout_s in all, a timeout."""
+        limit = self.max_response_bytes
+        declared = resp.headers.get("content-length")
+        if declared is not None and declared.isdigit() and int(declared) > limit and resp.status_code < 400:
+            raise LLMError(f"response body of {int(declared)} bytes is over max_response_bytes = {limit}")
+        deadline = time.monotonic() + self.timeout_s
+        chunks: list[bytes] = []
+        size = 0
+        for chunk in resp.iter_bytes():
+            size += len(chunk)
+            if size > limit:
+                if resp.status_code >= 400:
+                    break  # an error page: its start is enough
+                raise LLMError(f"response body is over max_response_bytes = {limit} (not read further)")
+            chunks.append(chunk)
+            if time.monotonic() > deadline:
+                raise httpx.ReadTimeout("the response took longer than timeout_s in all")
+        return b"".join(chunks)
+
+    def _parse(self, data: bytes) -> ChatResult:
         try:
-            data = resp.json()
-            choice = data["choices"][0]
+            parsed = json.loads(data)
+            choice = parsed["choices"][0]
             content = choice["message"].get("content")
+            if content is not None and not isinstance(content, str):
+                raise TypeError("content is not text")
         except (ValueError, KeyError, IndexError, TypeError, AttributeError):
-            raise _Retryable(f"malformed chat-completion body: {resp.text[:200]!r}") from None
-        usage = data.get("usage") or {}
-        u = {k: int(usage.get(k) or 0) for k in ("prompt_tokens", "completion_tokens")}
+            raise _Retryable(f"malformed chat-completion body: {data[:200]!r}") from None
+        usage = parsed.get("usage") or {}
+        try:
+            u = {k: max(0, int(usage.get(k) or 0)) for k in ("prompt_tokens", "completion_tokens")}
+        except (TypeError, ValueError, AttributeError, OverflowError):
+            u = {"prompt_tokens": 0, "completion_tokens": 0}
         with self._lock:
             self.counters["prompt_tokens"] += u["prompt_tokens"]
             self.counters["completion_tokens"] += u["completion_tokens"]
-        return ChatResult(text=content or "", usage=u, finish_reason=choice.get("finish_reason"))
+        finish = choice.get("finish_reason")
+        return ChatResult(text=self.scrub(content or ""), usage=u,
+                          finish_reason=finish if isinstance(finish, str) else None)

@@ -6,13 +6,25 @@ corrective follow-up if the answer cannot be read -> store. Only parsed answers 
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from pathlib import Path
 from typing import Any
 
 from cache.coalesce import Coalescer
-from cache.store import PromptStore, make_request, new_entry, request_key
+from cache.store import (
+    MAX_ANSWER_BYTES,
+    MAX_NAME_CHARS,
+    MAX_NAMES,
+    MAX_REASON_BYTES,
+    PromptStore,
+    StoreError,
+    check_parsed,
+    make_request,
+    new_entry,
+    request_key,
+)
 from schemas.status import Status
 from stages.ground import prompts
 from stages.ground.base import GROUNDERS, GroundingError, ObjectChoice, PartChoice
@@ -37,6 +49,7 @@ DEFAULTS: dict[str, Any] = {
     "retry_budget": 200,
     "backoff_s": 0.5,
     "backoff_max_s": 30.0,
+    "max_response_bytes": 256 * 1024,  # a larger response body is llm_error (never stored)
     "store": None,  # a directory; "none" turns the store off; unset -> the run's OUT/prompt-store
     "default_store": None,  # set by the pipeline
 }
@@ -52,10 +65,27 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "retry_budget": (int, type(None)),
     "backoff_s": (int, float),
     "backoff_max_s": (int, float),
+    "max_response_bytes": (int,),
     "base_url": (str, type(None)),
     "api_key_env": (str,),
     "store": (str, Path, type(None)),
     "default_store": (str, Path, type(None)),
+}
+
+
+# Closed ranges of the numeric options (a nan or inf is never in one).
+_RANGES: dict[str, tuple[float, float]] = {
+    "temperature": (0.0, 2.0),
+    "max_tokens": (0, 1_000_000),  # 0: not sent
+    "seed": (-(2**63), 2**63 - 1),
+    "timeout_s": (0.001, 86_400.0),
+    "connect_timeout_s": (0.001, 3_600.0),
+    "max_concurrency": (1, 1024),
+    "max_retries": (0, 100),
+    "retry_budget": (0, 1_000_000),
+    "backoff_s": (0.0, 3_600.0),
+    "backoff_max_s": (0.0, 3_600.0),
+    "max_response_bytes": (1024, 64 * 1024 * 1024),
 }
 
 
@@ -69,6 +99,16 @@ def check_options(options: dict[str, Any]) -> dict[str, Any]:
         types = _TYPES[key]
         if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
             raise SpecError(f"[grounding] {key} = {value!r} has the wrong type")
+        bounds = _RANGES.get(key)
+        if bounds is not None and value is not None:
+            lo, hi = bounds
+            if (isinstance(value, float) and not math.isfinite(value)) or not lo <= value <= hi:
+                raise SpecError(f"[grounding] {key} = {value!r}: must be a number in [{lo}, {hi}]")
+    if key_order := [k for k in ("backoff_s", "backoff_max_s") if k in options]:
+        merged = {**DEFAULTS, **options}
+        if merged["backoff_s"] > merged["backoff_max_s"]:
+            raise SpecError(f"[grounding] {key_order[0]}: backoff_s ({merged['backoff_s']}) must not exceed "
+                            f"backoff_max_s ({merged['backoff_max_s']})")
     return {**DEFAULTS, **options}
 
 
@@ -119,7 +159,10 @@ class OpenAIGrounder:
             if api_key is None and base_url.rstrip("/") == DEFAULT_BASE_URL:
                 raise SpecError(f"openai grounding: ${self.opts['api_key_env']} is not set (OpenAI needs a key)")
             if self.store_path is not None:
-                self._store = PromptStore(self.store_path)
+                try:
+                    self._store = PromptStore(self.store_path)
+                except StoreError as exc:  # e.g. a store with pickled rows: refused, never read
+                    raise SpecError(str(exc)) from None
             self._client = ChatClient(
                 base_url, api_key,
                 timeout_s=float(self.opts["timeout_s"]),
@@ -129,6 +172,7 @@ class OpenAIGrounder:
                 retry_budget=self.opts["retry_budget"],
                 backoff_s=float(self.opts["backoff_s"]),
                 backoff_max_s=float(self.opts["backoff_max_s"]),
+                max_response_bytes=int(self.opts["max_response_bytes"]),
             )
 
     def forget(self) -> None:
@@ -257,7 +301,11 @@ class OpenAIGrounder:
     def _resolve(self, kind: Kind, key: str, request: dict[str, Any], question: dict[str, Any],
                  parse_fn: Any) -> tuple[Answer, str]:
         if self._store is not None:
-            entry = self._store.get(key)
+            try:
+                entry = self._store.get(key)
+            except StoreError as exc:  # written into the store by other means: this record only
+                self._count("llm_errors")
+                raise GroundingError(f"{kind} prompt: {exc}", status=Status.LLM_ERROR) from None
             if entry is not None:
                 self._count("store_hits")
                 return Answer(list(entry["parsed"]["names"]), entry["parsed"].get("reason", "")), key
@@ -266,7 +314,7 @@ class OpenAIGrounder:
         usage = dict(first.usage)
         text, followup = first.text, False
         try:
-            ans = parse_fn(text)
+            ans = _fit(parse_fn(text))
         except ParseError as exc1:
             self._count("followups")
             messages = [*request["messages"], {"role": "assistant", "content": first.text},
@@ -275,7 +323,7 @@ class OpenAIGrounder:
             usage = {k: usage.get(k, 0) + second.usage.get(k, 0) for k in set(usage) | set(second.usage)}
             text, followup = second.text, True
             try:
-                ans = parse_fn(text)
+                ans = _fit(parse_fn(text))
             except ParseError as exc2:
                 self._count("unparsed")
                 raw = f"{first.text}\n--- after the follow-up ---\n{second.text}"
@@ -297,11 +345,28 @@ class OpenAIGrounder:
     def _complete(self, kind: Kind, body: dict[str, Any], raw: str | None):
         assert self._client is not None
         try:
-            return self._client.complete(body)
+            result = self._client.complete(body)
         except LLMError as exc:
             self._count("llm_errors")
             raise GroundingError(f"{kind} prompt: LLM server failed: {exc}", status=Status.LLM_ERROR,
                                  raw=raw) from None
+        if len(result.text.encode("utf-8", "surrogatepass")) > MAX_ANSWER_BYTES:
+            self._count("llm_errors")
+            raise GroundingError(f"{kind} prompt: the answer is over {MAX_ANSWER_BYTES // 1024} KiB (not stored)",
+                                 status=Status.LLM_ERROR, raw=result.text)
+        return result
+
+
+def _fit(ans: Answer) -> Answer:
+    """An answer within the store's sizes: too many or too long names cannot be read (ParseError: the
+    follow-up asks again); a long reason is cut to 4 KiB."""
+    if len(ans.names) > MAX_NAMES or any(len(n) > MAX_NAME_CHARS for n in ans.names):
+        raise ParseError(f"the answer names more than {MAX_NAMES} names or one over {MAX_NAME_CHARS} characters")
+    reason = ans.reason
+    if len(reason.encode("utf-8", "surrogatepass")) > MAX_REASON_BYTES:
+        reason = reason.encode("utf-8", "surrogatepass")[: MAX_REASON_BYTES - 3].decode("utf-8", "ignore") + "..."
+    check_parsed({"names": ans.names, "reason": reason}, "answer")
+    return Answer(list(ans.names), reason)
 
 
 @GROUNDERS.register("openai")

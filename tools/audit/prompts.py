@@ -11,34 +11,36 @@ from pathlib import Path
 from typing import Any
 
 STORE_DIR = "prompt-store"  # the pipeline's default: OUT/prompt-store
+STORE_DB = "cache.db"  # a directory is a store when it holds this file (cache/store.py DB_FILE)
 
 
 def store_path(out_dir: Path, run_json: dict[str, Any] | None, explicit: Path | None) -> Path | None:
     """The store to read: --store, else OUT/prompt-store, else the run config's grounding store option."""
     if explicit is not None:
-        if not Path(explicit).is_dir():
-            raise ValueError(f"prompt store not found: {explicit}")
+        if not (Path(explicit) / STORE_DB).is_file():
+            raise ValueError(f"prompt store not found: {explicit} (no {STORE_DB})")
         return Path(explicit)
     candidates = [Path(out_dir) / STORE_DIR]
     opts = ((run_json or {}).get("config") or {}).get("grounding", {}).get("options") or {}
     if isinstance(opts, dict) and isinstance(opts.get("store"), str) and opts["store"] not in ("", "none"):
         candidates.append(Path(opts["store"]))
-    return next((p for p in candidates if p.is_dir()), None)
+    return next((p for p in candidates if (p / STORE_DB).is_file()), None)
 
 
 class PromptLookup:
-    """Read-only access to a prompt store's entries by key (the directory must exist)."""
+    """Read-only access to a prompt store's entries by key: the store is opened read-only (it is never
+    created or changed), and a store holding rows oval never writes (pickles) is refused (StoreError)."""
 
     def __init__(self, path: Path):
-        from cache.store import PromptStore  # only when a store is there: opening one creates its files
+        from cache.store import StoreReader
 
         self.path = Path(path)
-        self._store = PromptStore(self.path)
+        self._store = StoreReader(self.path)
         self.found = 0
         self.missed = 0
 
     def get(self, key: str) -> dict[str, Any] | None:
-        entry = self._store.get(key)
+        entry = self._store.get(key, verify=True)
         if entry is None:
             self.missed += 1
         else:

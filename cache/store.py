@@ -140,10 +140,11 @@ def _check_request(request: Any, where: str) -> None:
 
 
 def _check_question(kind: str, question: Any, where: str) -> None:
-    want = {"objects": {"task", "objects"}, "part": {"task", "object"},
-            "alternatives": {"task", "object", "tried"}}[kind]
-    if not isinstance(question, dict) or set(question) != want:
-        raise StoreError(f"{where}: a {kind} entry's 'question' must have exactly {sorted(want)}")
+    """task (text), and what a grounder asks with: objects (names), object (text), tried (names)."""
+    allowed = {"objects": {"task", "objects"}, "part": {"task", "object"},
+               "alternatives": {"task", "object", "tried"}}[kind]
+    if not isinstance(question, dict) or "task" not in question or set(question) - allowed:
+        raise StoreError(f"{where}: a {kind} entry's 'question' must have 'task' and only {sorted(allowed)}")
     _text(where, "question.task", question["task"], MAX_NAME_CHARS)
     if "objects" in question:
         _names(where, "question.objects", question["objects"])

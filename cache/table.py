@@ -48,8 +48,10 @@ def build_table(entries: list[dict[str, Any]], model: str | None = None) -> tupl
     for e in sorted(entries, key=lambda e: (e.get("time", 0.0), e["key"])):
         q, names, reason = e["question"], e["parsed"]["names"], e["parsed"].get("reason", "")
         task = q["task"]
+        if e["kind"] != "objects" and "object" not in q:
+            continue  # an entry that does not say which object it asked about decides nothing
         if e["kind"] == "objects":
-            for obj in q["objects"]:
+            for obj in q.get("objects", []):
                 p = pairs.setdefault((obj, task), _Pair())
                 if obj in names:
                     p.chosen += 1
@@ -60,7 +62,7 @@ def build_table(entries: list[dict[str, Any]], model: str | None = None) -> tupl
             p = pairs.setdefault((q["object"], task), _Pair())
             p.part_names, p.part_reason = list(names), reason
         else:
-            pairs.setdefault((q["object"], task), _Pair()).alternatives.append((list(q["tried"]), list(names)))
+            pairs.setdefault((q["object"], task), _Pair()).alternatives.append((list(q.get("tried", [])), list(names)))
     out, conflicts, no_parts = [], 0, 0
     for (obj, task), p in sorted(pairs.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         parts = list(p.part_names)

@@ -206,3 +206,25 @@ def test_cache_stats_and_export_do_not_write_the_store(tmp_path):
         assert res.exit_code == 0, res.output
     assert {p.name: p.stat().st_mtime_ns for p in store.iterdir()} == before
     assert len((tmp_path / "d.jsonl").read_text().splitlines()) == 4
+
+
+def test_label_resume_refuses_a_pickle_store_in_the_grounder_actor(ray_local, tmp_path):
+    """`oval label --resume` on a run folder whose prompt-store was replaced: exit 2 naming the store; the
+    grounder actor (which holds the API key) never unpickles it."""
+    from test_llm_pipeline import write_corpus
+
+    marker = tmp_path / "ran"
+    manifest = write_corpus(tmp_path / "data", 2, ["knife"], ["cut"])
+    out = tmp_path / "out"
+    out.mkdir()
+    pickle_value_store(out / "prompt-store", marker)
+    with LLMServer(PaperBrain({("knife", "cut"): ["blade"]})) as srv:
+        res = runner.invoke(app, ["label", str(manifest), "-o", str(out), "--resume", "--detector", "gt",
+                                  "--segmenter", "gt", "--grounding", "openai:m", "--grasp", "none",
+                                  "--workers", "1", "--no-progress"],
+                            env={"OPENAI_BASE_URL": srv.base_url})
+        assert srv.requests == []
+    assert res.exit_code == 2, res.output
+    assert "not written by oval" in res.output and "prompt-store" in res.output
+    assert "Traceback" not in res.output
+    assert not marker.exists()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import time
 import traceback
 from dataclasses import dataclass
@@ -29,16 +30,47 @@ class Resources:
     batch_size: int = 16
 
 
+MAX_ERROR_CHARS = 1000
+_ANSI = re.compile(r"\x1b\[[0-?]*[ -/]*[@-~]|\x1b[@-_]")
+_FRAME = re.compile(r'^File ".*", line \d+')
+_EXC_LINE = re.compile(r"^[A-Za-z_][\w.]*(\([\w.]*\))?:(\s|$)")
+
+
+def error_line(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """`text` as one bounded line for a record's `error`: no ANSI codes, and of a traceback (Ray puts one
+    in its exceptions' text) only the exception after its last frame."""
+    lines = [ln.strip() for ln in _ANSI.sub("", text).splitlines() if ln.strip()]
+    frames = [i for i, ln in enumerate(lines) if _FRAME.match(ln)]
+    if frames:
+        rest = lines[frames[-1] + 1:]
+        start = next((i for i, ln in enumerate(rest) if _EXC_LINE.match(ln)), None)
+        lines = rest[start:] if start is not None else lines[-1:]
+    line = " ".join(" ".join(lines).split())
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+def _origin(exc: BaseException) -> BaseException:
+    """The exception a wrapper carries (Ray's RayTaskError keeps the task's exception as `cause`)."""
+    seen = {id(exc)}
+    while isinstance(getattr(exc, "cause", None), BaseException) and id(exc.cause) not in seen:
+        exc = exc.cause
+        seen.add(id(exc))
+    return exc
+
+
 def fail(row: Row, exc: BaseException) -> None:
-    """Mark a row failed from an exception (ItemError keeps its status; anything else is `error`)."""
+    """Mark a row failed from an exception (ItemError keeps its status; anything else is `error`). The
+    error is one line: the ItemError's message, else the exception's type and message and where it was
+    raised; never a traceback."""
+    exc = _origin(exc)
     if isinstance(exc, ItemError):
         row["status"] = exc.status.value
-        row["error"] = str(exc)
+        row["error"] = error_line(str(exc))
     else:
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
         row["status"] = Status.ERROR.value
-        row["error"] = f"{type(exc).__name__}: {exc}{where}"
+        row["error"] = error_line(f"{type(exc).__name__}: {exc}") + where
 
 
 class Stage:

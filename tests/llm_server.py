@@ -5,7 +5,9 @@ first (one per request, in order); after that `brain(body) -> Reply` answers. `P
 paper's three prompts from a {(object, task): [parts]} table in the paper's `Objects:` / `Part:` /
 `Reason:` format (or JSON when the request asks for a json_schema response format).
 
-Every request body and its headers are recorded in `requests` / `headers`.
+Every request body and its headers are recorded in `requests` / `headers`. A reply with a `stream` is
+sent chunked, piece by piece, and `streamed` counts the body bytes the client took before it hung up
+(a client that stops reading a huge body makes it small).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import re
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -28,6 +30,7 @@ class Reply:
     headers: dict[str, str] = field(default_factory=dict)
     delay_s: float = 0.0  # sleep before answering (a timeout when longer than the client's)
     drop: bool = False  # close the connection without any response
+    stream: Callable[[], Iterator[bytes]] | None = None  # the body, sent chunked (no Content-Length)
 
 
 def chat(content: str, prompt_tokens: int = 12, completion_tokens: int = 7, finish_reason: str = "stop",
@@ -42,6 +45,24 @@ def chat(content: str, prompt_tokens: int = 12, completion_tokens: int = 7, fini
         "usage": {"prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens,
                   "total_tokens": prompt_tokens + completion_tokens},
     })
+
+
+def streamed_chat(content_bytes: int, piece: int = 64 * 1024, pause_s: float = 0.0) -> Reply:
+    """A chat completion whose content is `content_bytes` of "x", generated and sent piece by piece."""
+    head, tail = json.dumps(chat("@@").body).encode().split(b"@@")
+
+    def pieces() -> Iterator[bytes]:
+        yield head
+        left = content_bytes
+        while left > 0:
+            n = min(piece, left)
+            left -= n
+            if pause_s:
+                time.sleep(pause_s)
+            yield b"x" * n
+        yield tail
+
+    return Reply(stream=pieces)
 
 
 _OBJ = re.compile(r"Your task is to (.+?)\. Which of these objects can do this task: (.+?)\n")
@@ -97,6 +118,7 @@ class LLMServer:
         self.headers: list[dict[str, str]] = []
         self._script: list[Reply] = []
         self._lock = threading.Lock()
+        self.streamed = 0
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -134,7 +156,27 @@ class LLMServer:
                     return
                 self._send(reply)
 
+            def _stream(self, reply: Reply) -> None:
+                assert reply.stream is not None
+                try:
+                    self.send_response(reply.status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Transfer-Encoding", "chunked")
+                    self.end_headers()
+                    for piece in reply.stream():
+                        self.wfile.write(b"%x\r\n%s\r\n" % (len(piece), piece))
+                        self.wfile.flush()
+                        with server._lock:
+                            server.streamed += len(piece)
+                    self.wfile.write(b"0\r\n\r\n")
+                    self.wfile.flush()
+                except OSError:
+                    self.close_connection = True  # the client stopped reading
+
             def _send(self, reply: Reply) -> None:
+                if reply.stream is not None:
+                    self._stream(reply)
+                    return
                 body = reply.body
                 if isinstance(body, dict | list):
                     data = json.dumps(body).encode()

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from schemas.status import Status
+from stages.base import error_line
 from stages.registry import Registry
 from storage.errors import ItemError
 
@@ -25,12 +26,26 @@ class PartChoice:
     prompt_keys: list[str] = field(default_factory=list)
 
 
+MAX_RAW_BYTES = 8 * 1024  # of the LLM's text kept in a record's llm_raw
+
+
+def cap_raw(raw: str | None) -> str | None:
+    """`raw` within MAX_RAW_BYTES (UTF-8), marked when cut."""
+    if raw is None:
+        return None
+    data = raw.encode("utf-8", "surrogatepass")
+    if len(data) <= MAX_RAW_BYTES:
+        return raw
+    mark = f"\n[... truncated: {len(data)} bytes in all]"
+    return data[: MAX_RAW_BYTES - len(mark.encode())].decode("utf-8", "ignore") + mark
+
+
 class GroundingError(ItemError):
-    """The grounder could not answer; `raw` keeps the LLM's unparsed text for the record."""
+    """The grounder could not answer; `raw` keeps the LLM's unparsed text for the record (at most 8 KiB)."""
 
     def __init__(self, message: str, status: Status = Status.LLM_UNPARSED, raw: str | None = None):
-        super().__init__(message, status)
-        self.raw = raw
+        super().__init__(error_line(message), status)
+        self.raw = cap_raw(raw)
 
 
 class Grounder(Protocol):

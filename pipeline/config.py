@@ -68,13 +68,22 @@ class RunConfig:
 _SECTIONS = {f.name: f for f in fields(RunConfig)}
 _OPEN_SECTIONS = {"detector", "segmenter", "grounding", "grasp"}  # unknown keys become backend options
 _GRASP_OFF = ("none", "off", "")
-_CHECKS = {
-    ("run", "workers"): lambda v: v >= 1,
-    ("run", "batch_size"): lambda v: v >= 1,
-    ("run", "limit"): lambda v: v >= 0,
-    ("grounding", "max_reprompts"): lambda v: v >= 0,
-    ("grounding", "mode"): lambda v: v in ("full", "no_reprompt", "vlm_only"),
+_MODES = ("full", "no_reprompt", "vlm_only")
+# The checked range of every numeric key of the fixed sections, and the mode's values.
+_RANGES: dict[tuple[str, str], tuple[int, int]] = {
+    ("run", "workers"): (1, 4096),
+    ("run", "batch_size"): (1, 1_000_000),
+    ("run", "limit"): (0, 2**62),  # 0 = all items
+    ("grounding", "max_reprompts"): (0, 100),
 }
+
+
+def _check_value(section: str, key: str, value: Any) -> None:
+    bounds = _RANGES.get((section, key))
+    if bounds is not None and not bounds[0] <= value <= bounds[1]:
+        raise ConfigError(f"[{section}] {key}: bad value {value!r} (must be in [{bounds[0]}, {bounds[1]}])")
+    if (section, key) == ("grounding", "mode") and value not in _MODES:
+        raise ConfigError(f"[{section}] {key}: bad value {value!r} (one of {', '.join(_MODES)})")
 
 
 def _check_type(section: str, key: str, value: Any, hint: Any) -> Any:
@@ -89,9 +98,7 @@ def _check_type(section: str, key: str, value: Any, hint: Any) -> Any:
     if not ok:
         want = "a list of strings" if origin is list else hint.__name__
         raise ConfigError(f"[{section}] {key}: expected {want}, got {value!r}")
-    check = _CHECKS.get((section, key))
-    if check is not None and not check(value):
-        raise ConfigError(f"[{section}] {key}: bad value {value!r}")
+    _check_value(section, key, value)
     return value
 
 

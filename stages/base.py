@@ -70,7 +70,7 @@ def fail(row: Row, exc: BaseException) -> None:
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
         row["status"] = Status.ERROR.value
-        row["error"] = error_line(f"{type(exc).__name__}: {exc}") + where
+        row["error"] = error_line(f"{type(exc).__name__}: {error_line(str(exc))}") + where
 
 
 class Stage:

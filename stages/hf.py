@@ -6,6 +6,7 @@ options are checked there, so a typo fails before any model loads) and loads in 
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections import defaultdict
@@ -57,14 +58,15 @@ def check_options(section: str, backend: str, options: dict[str, Any], defaults:
             if isinstance(default, bool):
                 ok = isinstance(value, bool)
             elif isinstance(default, float):
-                ok = _is_number(value)
+                ok = _is_number(value) and math.isfinite(value)  # nan and inf are in no range
                 value = float(value) if ok else value
             elif isinstance(default, int):
                 ok = isinstance(value, int) and not isinstance(value, bool)
             else:
                 ok = isinstance(value, type(default))
             if not ok:
-                raise SpecError(f"[{section}] {key} = {value!r}: expected {type(default).__name__}")
+                want = "a finite number" if isinstance(default, float) else type(default).__name__
+                raise SpecError(f"[{section}] {key} = {value!r}: expected {want}")
         out[key] = value
     return out
 
@@ -98,8 +100,8 @@ def check_common(section: str, opts: dict[str, Any]) -> None:
         raise SpecError(f"[{section}] dtype = {opts['dtype']!r}: expected auto, {', '.join(sorted(_DTYPES))}")
     if opts["batch_size"] < 1:
         raise SpecError(f"[{section}] batch_size = {opts['batch_size']!r}: must be >= 1")
-    if opts["num_cpus"] <= 0:
-        raise SpecError(f"[{section}] num_cpus = {opts['num_cpus']!r}: must be > 0")
+    if not 0 < opts["num_cpus"] <= 1024:
+        raise SpecError(f"[{section}] num_cpus = {opts['num_cpus']!r}: must be > 0 and <= 1024")
 
 
 def cuda_available() -> bool:

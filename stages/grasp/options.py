@@ -123,6 +123,8 @@ def parse_options(options: dict[str, Any]) -> AntipodalOptions:
     for key in ("num_grasps", "min_mask_px", "max_edges", "max_candidates", "plane_iterations", "batch_size"):
         if getattr(opts, key) < 1:
             raise SpecError(f"[grasp] {key} must be >= 1, got {getattr(opts, key)!r}")
+    if not 0 <= opts.seed < 2**31:  # numpy needs >= 0; open3d takes a 32-bit int
+        raise SpecError(f"[grasp] seed must be in [0, 2**31), got {opts.seed!r}")
     if not 0 < opts.friction_coef <= 1.0:
         raise SpecError(f"[grasp] friction_coef must be in (0, 1], got {opts.friction_coef!r}")
     if not 0 < opts.nms_angle <= 90:

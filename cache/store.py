@@ -10,6 +10,11 @@ An entry is a JSON object (stored as text, so that export/import and other langu
 
 diskcache's `Cache` is process-safe on one machine (not on NFS); a busy database makes a writer wait
 (`timeout_s`) instead of dropping the write as `FanoutCache` would.
+
+A store may come from someone else (a copied store, a downloaded run folder), so nothing in it is ever
+unpickled: rows go through `SafeDisk` (text keys, text/bytes values), and a store holding a pickle row, a
+pickled key, a value file outside it or an unknown setting is refused before diskcache reads it
+(`UnsafeStoreError`, naming the store). `StoreReader` opens a store read-only for tools that only look.
 """
 
 from __future__ import annotations

@@ -37,7 +37,8 @@ KINDS = ("objects", "part", "alternatives")
 DB_FILE = "cache.db"  # diskcache's database inside a store directory
 
 # Sizes an entry may have (import checks them; the grounder never stores more).
-MAX_NAMES = 64
+MAX_NAMES = 64  # in an answer
+MAX_QUESTION_NAMES = 1024  # objects given / names tried in a question
 MAX_NAME_CHARS = 200
 MAX_ANSWER_BYTES = 64 * 1024
 MAX_REASON_BYTES = 4 * 1024
@@ -94,11 +95,11 @@ def _text(where: str, field: str, value: Any, max_chars: int = MAX_TEXT_CHARS, m
     return value
 
 
-def _names(where: str, field: str, value: Any) -> list[str]:
+def _names(where: str, field: str, value: Any, most: int = MAX_NAMES) -> list[str]:
     if not isinstance(value, list):
         raise StoreError(f"{where}: {field} is {type(value).__name__}, not a list")
-    if len(value) > MAX_NAMES:
-        raise StoreError(f"{where}: {field} has {len(value)} names (at most {MAX_NAMES})")
+    if len(value) > most:
+        raise StoreError(f"{where}: {field} has {len(value)} names (at most {most})")
     for i, name in enumerate(value):
         _text(where, f"{field}[{i}]", name, MAX_NAME_CHARS)
     return value
@@ -152,11 +153,11 @@ def _check_question(kind: str, question: Any, where: str) -> None:
         raise StoreError(f"{where}: a {kind} entry's 'question' must have 'task' and only {sorted(allowed)}")
     _text(where, "question.task", question["task"], MAX_NAME_CHARS)
     if "objects" in question:
-        _names(where, "question.objects", question["objects"])
+        _names(where, "question.objects", question["objects"], MAX_QUESTION_NAMES)
     if "object" in question:
         _text(where, "question.object", question["object"], MAX_NAME_CHARS)
     if "tried" in question:
-        _names(where, "question.tried", question["tried"])
+        _names(where, "question.tried", question["tried"], MAX_QUESTION_NAMES)
 
 
 _ENTRY_FIELDS = {"v", "key", "request", "kind", "question", "answer", "parsed", "usage", "time", "seconds",

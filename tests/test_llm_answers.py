@@ -130,3 +130,12 @@ def test_error_pages_are_read_bounded_too(server):
     with pytest.raises(LLMError, match="HTTP 400"):
         c.complete(BODY)
     assert server.streamed < 32 * 1024 * 1024
+
+
+def test_a_name_over_200_characters_is_unparsed_and_never_stored(server, tmp_path):
+    g = grounder(server, tmp_path / "s")
+    server.push(chat("Part: " + "x" * 300 + "\nReason: r"), chat("Part: " + "y" * 300 + "\nReason: r"))
+    with pytest.raises(GroundingError) as info:
+        g.choose_part("cut", "knife")
+    assert info.value.status == Status.LLM_UNPARSED and "200 characters" in str(info.value)
+    assert len(PromptStore(tmp_path / "s")) == 0

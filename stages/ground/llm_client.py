@@ -197,10 +197,11 @@ class ChatClient:
     def _once(self, body: dict[str, Any]) -> ChatResult:
         with self._slots:
             self._count("requests")
+            deadline = time.monotonic() + self.timeout_s
             try:
                 with self._http.stream("POST", self._url, content=json.dumps(body).encode()) as resp:
                     status = resp.status_code
-                    data = self._read_body(resp)
+                    data = self._read_body(resp, deadline)
             except httpx.TimeoutException as exc:
                 raise _Retryable(f"timeout ({type(exc).__name__})") from None
             except httpx.TransportError as exc:
@@ -212,14 +213,13 @@ class ChatClient:
             raise LLMError(f"HTTP {status} (not retried): {self._scrub(text[:300])}")
         return self._parse(data)
 
-    def _read_body(self, resp: httpx.Response) -> bytes:
+    def _read_body(self, resp: httpx.Response, deadline: float) -> bytes:
         """The (decoded) body, read in chunks: past max_response_bytes it is an LLMError (not retried: the
         same question would give as long an answer); past timeout_s in all, a timeout."""
         limit = self.max_response_bytes
         declared = resp.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit and resp.status_code < 400:
             raise LLMError(f"response body of {int(declared)} bytes is over max_response_bytes = {limit}")
-        deadline = time.monotonic() + self.timeout_s
         chunks: list[bytes] = []
         size = 0
         for chunk in resp.iter_bytes():

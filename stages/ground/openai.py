@@ -358,15 +358,16 @@ class OpenAIGrounder:
 
 
 def _fit(ans: Answer) -> Answer:
-    """An answer within the store's sizes: too many or too long names cannot be read (ParseError: the
-    follow-up asks again); a long reason is cut to 4 KiB."""
-    if len(ans.names) > MAX_NAMES or any(len(n) > MAX_NAME_CHARS for n in ans.names):
-        raise ParseError(f"the answer names more than {MAX_NAMES} names or one over {MAX_NAME_CHARS} characters")
+    """An answer within the store's sizes: a name over 200 characters cannot be read (ParseError: the
+    follow-up asks again); the best 64 names are kept; a long reason is cut to 4 KiB."""
+    if any(len(n) > MAX_NAME_CHARS for n in ans.names):
+        raise ParseError(f"the answer names a name over {MAX_NAME_CHARS} characters")
+    names = list(ans.names[:MAX_NAMES])
     reason = ans.reason
     if len(reason.encode("utf-8", "surrogatepass")) > MAX_REASON_BYTES:
         reason = reason.encode("utf-8", "surrogatepass")[: MAX_REASON_BYTES - 3].decode("utf-8", "ignore") + "..."
-    check_parsed({"names": ans.names, "reason": reason}, "answer")
-    return Answer(list(ans.names), reason)
+    check_parsed({"names": names, "reason": reason}, "answer")
+    return Answer(names, reason)
 
 
 @GROUNDERS.register("openai")

@@ -56,6 +56,18 @@ BACKENDS_STRUCT = pa.struct(
 
 _M = {f.name: f for f in MANIFEST_SCHEMA}
 
+# What decided a record in a review (`oval import`): source is "label-studio", "coco:<file>", "decisions" or
+# "none"; decision is "corrected", "accepted", "rejected", "needs_fix" or null (unreviewed).
+REVIEW_STRUCT = pa.struct(
+    [
+        pa.field("source", pa.string()),
+        pa.field("decision", pa.string()),
+        pa.field("annotator", pa.string()),
+        pa.field("time", pa.string()),  # ISO 8601, as the review tool wrote it
+        pa.field("note", pa.string()),
+    ]
+)
+
 RECORD_SCHEMA = pa.schema(
     [
         pa.field("item_id", pa.string(), nullable=False),
@@ -93,6 +105,7 @@ RECORD_SCHEMA = pa.schema(
         pa.field("stage_ms", STAGE_MS_STRUCT),
         pa.field("backends", BACKENDS_STRUCT),
         pa.field("backend_info", pa.string()),  # JSON: checkpoint paths/revisions, thresholds
+        pa.field("review", REVIEW_STRUCT),  # null until `oval import` writes a reviewed run
     ]
 )
 
@@ -117,6 +130,7 @@ RECORD_DOCS = {
     "prompt_keys": "prompt-store keys of the LLM answers used",
     "stage_ms": "milliseconds spent per stage on this record",
     "backends, backend_info": "backend spec strings; JSON with checkpoints, revisions and thresholds",
+    "review": "what decided in a review (`oval import`): source, decision, annotator, time, note",
 }
 
 

@@ -15,6 +15,7 @@ class Status(StrEnum):
     LLM_ERROR = "llm_error"  # the LLM server failed past the retry budget
     BAD_INPUT = "bad_input"  # an input file is missing, corrupt or inconsistent
     ERROR = "error"  # a bug or an unexpected failure inside a stage
+    REJECTED = "rejected"  # a reviewer rejected the label (`oval import`: Label Studio, COCO, decisions)
 
 
 TERMINAL_FAILURES = frozenset(s for s in Status if s not in (Status.PENDING, Status.OK))

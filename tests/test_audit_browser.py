@@ -5,12 +5,14 @@
 
 from __future__ import annotations
 
+import datetime as dt
+import json
 import os
 from collections import Counter
 from pathlib import Path
 
 import pytest
-from test_audit_records import write_run
+from test_audit_records import with_quality, write_run
 
 from tools.audit import build_report
 
@@ -91,7 +93,9 @@ def test_report_in_chromium(tmp_path: Path, page) -> None:
     page.click("#f-reset")
     assert len(_visible(page)) == len(rows)
 
-    # The object filter, set by clicking the "(none)" row of the summary's object table.
+    # The object filter, set by clicking the "(none)" row of the summary's object table (opened first:
+    # the summary follows the cards, collapsed).
+    page.click("#summary > details > summary")
     page.click('#t-object a[data-filter="object=(none)"]')
     shown = _visible(page)
     assert len(shown) == sum(r["object_label"] is None for r in rows) > 0
@@ -107,11 +111,77 @@ def test_report_in_chromium(tmp_path: Path, page) -> None:
     page.click("#f-reset")
 
     # A record's prompts open to show the question sent and the answer read.
-    first = page.locator("article.rec details.prompt").first
+    card = page.locator("article.rec", has=page.locator("details.prompt")).first
+    card.locator("details.info > summary").click()
+    first = card.locator("details.prompt").first
     first.locator("summary").click()
     assert "Your task is to" in first.inner_text()
 
     shot = tmp_path / "report.png"
     page.screenshot(path=str(shot), full_page=True)
     assert shot.stat().st_size > 10_000
+    assert problems == []
+
+
+def test_review_decisions_in_chromium(tmp_path: Path, page) -> None:
+    """Cards sorted worst quality first, flags filter, decisions by click and keyboard survive a reload and
+    download as decisions.jsonl."""
+    out, rows = write_run(tmp_path, n_images=6)
+    rows = with_quality(out)
+    index = build_report(out, tmp_path / "report", sample=None, progress=False)
+    requests: list[str] = []
+    page.on("request", lambda r: requests.append(r.url))
+    problems: list[str] = []
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    page.goto(index.resolve().as_uri())
+    page.wait_for_load_state("load")
+
+    # Worst first: the DOM order follows quality.score.
+    shown = page.eval_on_selector_all("article.rec", "els => els.map(e => [e.dataset.item, e.dataset.task])")
+    want = [(r["item_id"], r["task"]) for r in sorted(rows, key=lambda r: r["quality"]["score"])]
+    assert [tuple(x) for x in shown] == want
+    # Flags are badges; clicking one filters the cards to that flag.
+    page.locator("article.rec a.flag", has_text="whole_object").first.click()
+    flagged = _visible(page)
+    assert len(flagged) == sum("whole_object" in r["quality"]["flags"] for r in rows) > 0
+    assert all("whole_object" in f["flags"].split() for f in flagged)
+    assert page.input_value("#f-flag") == "whole_object"
+    page.click("#f-reset")
+
+    cards = page.locator("article.rec")
+    cards.nth(0).locator("button[data-decision=accept]").click()  # by click
+    cards.nth(1).locator("h3").click()  # the keyboard now acts on the second card
+    page.keyboard.press("r")  # rejects it and moves on to the third
+    assert "current" in (cards.nth(2).get_attribute("class") or "")
+    page.keyboard.press("n")
+    page.keyboard.type("mask spills onto the table")
+    page.keyboard.press("Enter")
+    page.keyboard.press("f")
+    page.keyboard.press("ArrowLeft")  # now on the fourth card (f moved on); back to the third
+    assert "current" in (cards.nth(2).get_attribute("class") or "")
+    assert page.inner_text("#decided") == "3"
+
+    page.reload()
+    page.wait_for_load_state("load")
+    after = page.eval_on_selector_all("article.rec", "els => els.map(e => e.dataset.decision)")
+    assert after[:4] == ["accept", "reject", "needs_fix", ""]
+    page.select_option("#f-decision", "undecided")
+    assert len(_visible(page)) == len(rows) - 3
+
+    with page.expect_download() as info:
+        page.click("#download")
+    dl = info.value
+    assert dl.suggested_filename == "decisions.jsonl"
+    path = tmp_path / "decisions.jsonl"
+    dl.save_as(str(path))
+    lines = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
+    got = {(d["item_id"], d["task"]): d for d in lines}
+    assert set(got) == set(want[:3])
+    assert [got[k]["decision"] for k in want[:3]] == ["accept", "reject", "needs_fix"]
+    assert got[want[2]]["note"] == "mask spills onto the table" and got[want[0]]["note"] == ""
+    for d in lines:
+        assert set(d) == {"item_id", "task", "decision", "note", "time"}
+        dt.datetime.fromisoformat(d["time"].replace("Z", "+00:00"))
+    # Static page: nothing but the report's own files (and the download's blob) was requested.
+    assert all(u.startswith(("file://", "blob:", "data:")) for u in requests), requests
     assert problems == []

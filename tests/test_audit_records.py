@@ -10,6 +10,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -228,3 +229,23 @@ def test_sampling_is_deterministic_and_nested() -> None:
     assert sample_indices(ids, tasks, 1000) == list(range(500))
     with pytest.raises(ValueError, match=">= 0"):
         sample_indices(ids, tasks, -1)
+
+
+FLAG_CYCLE = (["whole_object"], [], ["tiny_part", "fragmented"], ["reprompted"], [])
+
+
+def with_quality(out: Path) -> list[dict[str, Any]]:
+    """Rewrite the run's shards with a `quality` struct {score, flags} per record (the column the quality
+    stage adds); returns the records. Scores are distinct, so the worst-first order is known."""
+    table = load_records(out)
+    rows = table.to_pylist()
+    for i, rec in enumerate(rows):
+        rec["quality"] = {"score": round(((i * 7) % len(rows)) / len(rows), 4), "flags": FLAG_CYCLE[i % 5]}
+    quality = pa.array(
+        [r["quality"] for r in rows],
+        pa.struct([pa.field("score", pa.float32()), pa.field("flags", pa.list_(pa.string()))]),
+    )
+    for shard in (out / "records").glob("*.parquet"):
+        shard.unlink()
+    pq.write_table(table.append_column("quality", quality), out / "records" / "shard-q.parquet")
+    return rows

@@ -282,3 +282,41 @@ def test_ground_truth_outline_and_iou(tmp_path: Path) -> None:
     Path(with_gt[0]["label_path"]).write_bytes(b"not a png")
     html = build_report(out, tmp_path / "r3", progress=False).read_text(encoding="utf-8")
     assert "ground truth not shown: label file is not a readable image" in html
+
+
+def _order(html: str) -> list[tuple[str, str]]:
+    return re.findall(r'<article class="rec"[^>]*data-task="([^"]*)"[^>]*data-item="([^"]*)"', html)
+
+
+def test_cards_sorted_worst_first_with_flags(tmp_path: Path) -> None:
+    from test_audit_records import with_quality
+
+    out, rows = write_run(tmp_path)
+    # No quality column yet: `quality` falls back to status order (failures first, ok last), then item.
+    html = build_report(out, tmp_path / "r0", sample=None, progress=False).read_text(encoding="utf-8")
+    got = [(item, task) for task, item in _order(html)]
+    ok_last = sorted(rows, key=lambda r: (r["status"] == "ok", r["status"], r["item_id"], r["task"]))
+    assert got == [(r["item_id"], r["task"]) for r in ok_last]
+    assert "the records carry no quality score" in html and 'id="f-flag"' not in html
+    html = build_report(out, tmp_path / "r1", sample=None, progress=False, sort="item").read_text(
+        encoding="utf-8"
+    )
+    assert [(i, t) for t, i in _order(html)] == sorted((r["item_id"], r["task"]) for r in rows)
+    with pytest.raises(ValueError, match="unknown sort 'best'"):
+        build_report(out, tmp_path / "r2", progress=False, sort="best")
+
+    rows = with_quality(out)
+    html = build_report(out, tmp_path / "r3", sample=None, progress=False).read_text(encoding="utf-8")
+    want = sorted(rows, key=lambda r: r["quality"]["score"])
+    assert [(i, t) for t, i in _order(html)] == [(r["item_id"], r["task"]) for r in want]
+    assert "Sorted by quality score, worst first." in html
+    assert html.count('class="flag" data-filter="flag=whole_object"') == sum(
+        "whole_object" in r["quality"]["flags"] for r in rows
+    )
+    assert '<option value="tiny_part">' in html and f"q {want[0]['quality']['score']:.2f}" in html
+    # The cards come before the (collapsed) summary and run tables.
+    assert html.index('id="rows"') < html.index('id="summary"') < html.index('id="run"')
+    res = CliRunner().invoke(app, ["audit", str(out), "-o", str(tmp_path / "r4"), "--sort", "task"])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(app, ["audit", str(out), "-o", str(tmp_path / "r5"), "--sort", "nope"])
+    assert res.exit_code == 2 and "unknown sort" in res.output

@@ -41,6 +41,14 @@ def audit(
         bool,
         typer.Option("--gt/--no-gt", help="Outline the ground truth (when the manifest has it), with IoU."),
     ] = True,
+    sort: Annotated[
+        str,
+        typer.Option(
+            "--sort",
+            help="Card order: quality (worst quality.score first; status order when the run has no score), "
+            "item, status (failures first) or task.",
+        ),
+    ] = "quality",
     store: Annotated[
         Path | None,
         typer.Option(
@@ -50,7 +58,13 @@ def audit(
         ),
     ] = None,
 ) -> None:
-    """Write a static HTML report of a run; open REPORT/index.html from disk.
+    """Write a static HTML review page of a run; open REPORT/index.html from disk.
+
+    The page opens on a grid of overlays, worst quality first, with the
+    quality flags as badges and filters. Mark each card accept / reject /
+    needs fix (click, or keys a r f and the arrows), add a note, and
+    "Download decisions" saves decisions.jsonl for `oval import decisions`.
+    Decisions stay in the browser (localStorage) across reloads.
 
     The summary (records by status, task and object; parts chosen per
     object and task; LLM requests, store hits, tokens; time per stage)
@@ -66,6 +80,8 @@ def audit(
         oval audit runs/umd -o fails -s no_part -s no_object --all
 
         oval audit runs/umd -o report-cut --task cut --sample 50
+
+        oval audit runs/umd -o by-item --sort item --all
     """
     try:
         index = build_report(
@@ -78,6 +94,7 @@ def audit(
             progress=progress,
             store=store,
             with_gt=gt,
+            sort=sort,
         )
     except (RunError, ValueError) as exc:
         typer.echo(f"oval audit: {exc}", err=True)

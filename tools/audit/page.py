@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from html import escape
 from typing import Any
 
+from tools.audit.order import quality_of
 from tools.audit.overlay import BEST_GRASP, DETECTION, GRASP, GT, MASK, OBJECT
 from tools.audit.summary import NONE, Table
 
@@ -144,18 +145,45 @@ def _view(v: View, rec: dict[str, Any], lazy: bool) -> str:
     )
 
 
+DECISIONS = (("accept", "a", "accept"), ("reject", "r", "reject"), ("needs_fix", "f", "needs fix"))
+
+
+def _badges(rec: dict[str, Any]) -> str:
+    """The quality score and flags, when the record has a `quality` struct; each flag filters when clicked."""
+    score, flags = quality_of(rec)
+    out = []
+    if score is not None:
+        level = "bad" if score < 0.5 else ("warn" if score < 0.8 else "good")
+        out.append(f'<span class="qscore q-{level}" title="quality score">q {score:.2f}</span>')
+    out += [f'<a href="#records" class="flag" data-filter="flag={_e(f)}">{_e(f)}</a>' for f in flags]
+    return f'<div class="badges">{"".join(out)}</div>' if out else ""
+
+
+def _decide(anchor: str) -> str:
+    buttons = "".join(
+        f'<button type="button" class="d-{value}" data-decision="{value}" title="{label} (key {key})">'
+        f"{label}</button>"
+        for value, key, label in DECISIONS
+    )
+    return (
+        f'<div class="decide">{buttons}'
+        f'<input class="note" type="text" placeholder="note" aria-label="note for {_e(anchor)}"></div>'
+    )
+
+
 def card_html(card: Card, anchor: str, lazy: bool = False) -> str:
     rec = card.rec
     status = rec.get("status") or ""
     obj = rec.get("object_label") or NONE
+    score, flags = quality_of(rec)
     text = " ".join(
         str(v)
-        for v in (rec.get("item_id"), rec.get("task"), obj, rec.get("part"), rec.get("error"), status)
+        for v in (rec.get("item_id"), rec.get("task"), obj, rec.get("part"), rec.get("error"), status, *flags)
         if v
     ).lower()
     rows = []
-    score = rec.get("object_score")
-    obj_text = f"<b>{_e(rec.get('object_label'))}</b>" + (f" ({score:.2f})" if score is not None else "")
+    det_score = rec.get("object_score")
+    obj_text = f"<b>{_e(rec.get('object_label'))}</b>" + (f" ({det_score:.2f})" if det_score is not None else "")
     rows.append(_row("object", obj_text if rec.get("object_label") else '<span class="muted">none</span>'))
     if rec.get("object_reason"):
         rows.append(_row("why", _e(rec["object_reason"])))
@@ -180,6 +208,8 @@ def card_html(card: Card, anchor: str, lazy: bool = False) -> str:
     rows.append(_row("parts tried", _parts(rec) + after))
     if rec.get("mask_score") is not None:
         rows.append(_row("mask score", f"{rec['mask_score']:.3f}"))
+    if score is not None:
+        rows.append(_row("quality", f"{score:.3f}" + (f" ({_e(', '.join(flags))})" if flags else "")))
     if card.gt is not None:
         g = card.gt
         rows.append(
@@ -195,6 +225,10 @@ def card_html(card: Card, anchor: str, lazy: bool = False) -> str:
         rows.append(_row("LLM answer", f"<pre>{_e(rec['llm_raw'])}</pre>"))
     if rec.get("grounding_source"):
         rows.append(_row("grounding", _e(rec["grounding_source"])))
+    review = rec.get("review") or {}
+    if review.get("source"):
+        said = ", ".join(_e(review.get(k)) for k in ("decision", "annotator", "time", "note") if review.get(k))
+        rows.append(_row("review", f"{_e(review['source'])}" + (f": {said}" if said else "")))
     keys = rec.get("prompt_keys") or []
     if card.prompts:
         rows.append(_row("prompts", "".join(_prompt(k, v) for k, v in card.prompts)))
@@ -209,13 +243,25 @@ def card_html(card: Card, anchor: str, lazy: bool = False) -> str:
     for note in card.notes:
         rows.append(_row("note", f'<span class="muted">{_e(note)}</span>'))
     title = f"{_e(rec.get('item_id'))} &middot; {_e(rec.get('task'))}"
+    gist = " &middot; ".join(
+        x
+        for x in (
+            _e(rec.get("object_label")) if rec.get("object_label") else "no object",
+            _e(part) if part else "no part",
+            f"IoU {card.gt['iou']:.2f}" if card.gt is not None else "",
+        )
+        if x
+    )
     return (
         f'<article class="rec" id="{_e(anchor)}" data-status="{_e(status)}" data-task="{_e(rec.get("task"))}"'
-        f' data-object="{_e(obj)}" data-text="{_e(text)}">'
+        f' data-object="{_e(obj)}" data-text="{_e(text)}" data-item="{_e(rec.get("item_id"))}"'
+        f' data-flags="{_e(" ".join(flags))}" data-score="{"" if score is None else f"{score:.4f}"}"'
+        f' data-decision="" tabindex="-1">'
         f'<div class="views">{"".join(_view(v, rec, lazy) for v in card.images)}</div>'
-        f'<div class="info"><h3>{title} <span class="status s-{_e(status)}">{_e(status)}</span>'
+        f'<h3>{title} <span class="status s-{_e(status)}">{_e(status)}</span>'
         f' <a class="muted" href="#{_e(anchor)}">#</a></h3>'
-        f"<dl>{''.join(rows)}</dl></div></article>"
+        f"{_badges(rec)}{_decide(anchor)}"
+        f'<details class="info"><summary>{gist}</summary><dl>{"".join(rows)}</dl></details></article>'
     )
 
 
@@ -231,11 +277,16 @@ def page_html(
     run: list[Table],
     run_json: dict[str, Any] | None,
     cards: list[tuple[str, Card]],
+    run_id: str = "",
 ) -> str:
-    """The whole index.html."""
+    """The whole index.html: the cards first (in the order given), then the summary and run.json, collapsed.
+
+    `run_id` keys the reviewer's decisions in the browser's localStorage (one set per run folder).
+    """
     statuses = sorted({c.rec.get("status") or "" for _, c in cards})
     tasks = sorted({c.rec.get("task") or "" for _, c in cards})
     objects = sorted({c.rec.get("object_label") or NONE for _, c in cards}, key=lambda x: (x == NONE, x))
+    flags = sorted({f for _, c in cards for f in quality_of(c.rec)[1]})
     legend = " ".join(
         [
             _swatch(OBJECT, "chosen object"),
@@ -253,9 +304,12 @@ def page_html(
     run_section = ""
     if run:
         run_section = (
-            '<section id="run"><h2>The run (run.json)</h2>'
-            f'<div class="tables">{"".join(table_html(t) for t in run)}</div>{raw}</section>'
+            '<section id="run"><details><summary><h2>The run (run.json)</h2></summary>'
+            f'<div class="tables">{"".join(table_html(t) for t in run)}</div>{raw}</details></section>'
         )
+    flag_filter = _options("f-flag", "flag", flags) if flags else ""
+    decision_filter = _options("f-decision", "decision", ["undecided", "accept", "reject", "needs_fix"])
+    keys = "keys: &larr; &rarr; &uarr; &darr; move, a accept, r reject, f needs fix, n note"
     return f"""<!doctype html>
 <html lang="en">
 <head>
@@ -266,24 +320,26 @@ def page_html(
 <link rel="stylesheet" href="report.css">
 <script src="report.js" defer></script>
 </head>
-<body>
+<body data-run="{_e(run_id)}">
 <header>
 <h1>{_e(title)}</h1>
 {"".join(f"<p>{line}</p>" for line in header)}
-<nav><a href="#summary">summary</a><a href="#run">run</a><a href="#records">records</a></nav>
+<nav><a href="#records">records</a><a href="#summary">summary</a><a href="#run">run</a></nav>
 </header>
-<section id="summary"><h2>Summary (computed from the records)</h2>
-<div class="tables">{"".join(table_html(t) for t in summary)}</div>
-</section>
-{run_section}
 <section id="records"><h2>Records</h2>
 <div class="filters">
 {_options("f-status", "status", statuses)}
 {_options("f-task", "task", tasks)}
 {_options("f-object", "object", objects)}
+{flag_filter}
+{decision_filter}
 <label>text <input id="f-text" type="search" placeholder="item, part, error..."></label>
 <button id="f-reset" type="button">reset</button>
 <span><b id="shown">{len(cards)}</b> of {len(cards)} shown</span>
+<span><b id="decided">0</b> decided</span>
+<button id="download" type="button">Download decisions</button>
+<button id="forget" type="button" title="clear this run's decisions from this browser">clear decisions</button>
+<span class="muted">{keys}</span>
 <span class="legend">{legend}</span>
 </div>
 <p id="empty" class="muted">No record matches these filters.</p>
@@ -291,6 +347,10 @@ def page_html(
 {"".join(card_html(card, anchor, len(cards) > LAZY_ABOVE) for anchor, card in cards)}
 </div>
 </section>
+<section id="summary"><details><summary><h2>Summary (computed from the records)</h2></summary>
+<div class="tables">{"".join(table_html(t) for t in summary)}</div>
+</details></section>
+{run_section}
 </body>
 </html>
 """

@@ -22,6 +22,7 @@ from storage.errors import InputError
 from storage.run_folder import load_run_json, read_records
 from tools.audit import overlay
 from tools.audit.gt import gt_mask, iou
+from tools.audit.order import SORTS, sort_rows
 from tools.audit.page import Card, View, page_html
 from tools.audit.prompts import PromptLookup, entry_view, store_path
 from tools.audit.runinfo import run_tables, status_mismatch
@@ -162,14 +163,18 @@ def build_report(
     progress: bool = True,
     store: Path | None = None,
     with_gt: bool = True,
+    sort: str = "quality",
 ) -> Path:
     """Write the audit report of the run in `out_dir` to `report_dir`; returns the path of index.html.
 
     The summary covers every record of the run; the record list shows those matching `statuses` and
     `tasks`, at most `sample` of them (None: all), chosen by a hash of (item_id, task). The prompts
     behind each record are read from `store` (default: OUT/prompt-store, when there is one). With
-    `with_gt`, a record whose manifest row has ground truth gets its outline and the mask's IoU.
+    `with_gt`, a record whose manifest row has ground truth gets its outline and the mask's IoU. The
+    cards are ordered by `sort` (tools.audit.order: worst quality first by default).
     """
+    if sort not in SORTS:
+        raise ValueError(f"unknown sort '{sort}'; choose one of: {', '.join(SORTS)}")
     out_dir, report_dir = Path(out_dir), Path(report_dir)
     table = read_records(out_dir)
     run_json = load_run_json(out_dir)
@@ -184,9 +189,19 @@ def build_report(
     finally:
         if lookup is not None:
             lookup.close()
-    header = _header(table, out_dir, run_json, len(cards), statuses, tasks) + [_store_line(spath, lookup)]
+    # Rendered in item order (each image read once), shown in the order asked for.
+    order, used = sort_rows(rows, sort)
+    cards = [cards[i] for i in order]
+    header = _header(table, out_dir, run_json, len(cards), statuses, tasks)
+    header += [_sort_line(sort, used), _store_line(spath, lookup)]
     html = page_html(
-        f"oval audit: {out_dir.name}", header, summarize(table), run_tables(run_json), run_json, cards
+        f"oval audit: {out_dir.name}",
+        header,
+        summarize(table),
+        run_tables(run_json),
+        run_json,
+        cards,
+        run_id=str(out_dir.resolve()),
     )
     for asset in ("report.css", "report.js"):
         shutil.copyfile(ASSETS / asset, report_dir / asset)
@@ -232,6 +247,19 @@ def _header(
 
 def _h(value: object) -> str:
     return escape(str(value), quote=True)
+
+
+def _sort_line(asked: str, used: str) -> str:
+    what = {
+        "quality": "quality score, worst first",
+        "status": "status (failures first, ok last), then item",
+        "item": "item, then task",
+        "task": "task, then item",
+    }[used]
+    line = f"Sorted by {what}"
+    if asked != used:
+        line += " (the records carry no quality score)"
+    return line + "."
 
 
 def _store_line(path: Path | None, lookup: PromptLookup | None) -> str:

@@ -22,12 +22,14 @@ app = typer.Typer(
 from tools.label_cli import label_command  # noqa: E402
 from tools.manifest_cli import app as manifest_app  # noqa: E402
 from tools.presets_cli import presets_command  # noqa: E402
+from tools.review.cli import app as import_app  # noqa: E402
 
 app.command("label")(label_command)
 app.add_typer(manifest_app, name="manifest")
 app.command("audit")(audit)
 app.add_typer(cache_app, name="cache")
 app.add_typer(export_app, name="export")
+app.add_typer(import_app, name="import")
 app.command("presets")(presets_command)
 app.add_typer(score_app, name="score")
 app.add_typer(synth_app, name="synth")

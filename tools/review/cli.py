@@ -1,0 +1,88 @@
+"""`oval import label-studio|coco|decisions FILE --run OUT -o REVIEWED`: a reviewed copy of a run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from storage.errors import InputError, RunError
+from tools.review.apply import keys_of, load_run, write_reviewed
+from tools.review.coco import read_coco
+from tools.review.decisions import read_decisions
+from tools.review.label_studio import read_label_studio
+
+app = typer.Typer(
+    help="Bring a review back: write a reviewed copy of a run (OUT is never modified).", no_args_is_help=True
+)
+
+RunOpt = Annotated[Path, typer.Option("--run", help="The run that was reviewed (OUT).", show_default=False)]
+DestOpt = Annotated[
+    Path, typer.Option("-o", "--output", help="The reviewed run folder to write (new).", show_default=False)
+]
+
+
+def _run(kind: str, file: Path, run: Path, dest: Path) -> None:
+    try:
+        table = load_run(run)
+        if kind == "label-studio":
+            verdicts = read_label_studio(file)
+        elif kind == "coco":
+            had = dict(zip(keys_of(table), (m is not None for m in table.column("mask").to_pylist()), strict=True))
+            verdicts = read_coco(file, had)
+        else:
+            verdicts = read_decisions(file)
+        summary = write_reviewed(run, dest, table, verdicts, f"{kind}:{file.name}")
+    except (RunError, InputError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    counts = ", ".join(f"{k} {v}" for k, v in summary["counts"].items())
+    typer.echo(f"{dest}: {table.num_rows} records ({counts})")
+
+
+@app.command("label-studio")
+def label_studio(
+    export: Annotated[Path, typer.Argument(help="The project's JSON export.", show_default=False)],
+    run: RunOpt,
+    output: DestOpt,
+) -> None:
+    """A Label Studio project export (JSON) of tasks from `oval export label-studio`.
+
+    Examples:
+
+        oval import label-studio project-1.json --run runs/umd -o runs/umd-reviewed
+    """
+    _run("label-studio", export, run, output)
+
+
+@app.command("coco")
+def coco(
+    file: Annotated[Path, typer.Argument(help="The edited COCO file.", show_default=False)],
+    run: RunOpt,
+    output: DestOpt,
+) -> None:
+    """A COCO file from `oval export coco`, edited (images carry item_id, annotations task).
+
+    A deleted annotation rejects its record; a changed one replaces the mask.
+
+    Examples:
+
+        oval import coco fixed.json --run runs/umd -o runs/umd-reviewed
+    """
+    _run("coco", file, run, output)
+
+
+@app.command("decisions")
+def decisions(
+    file: Annotated[Path, typer.Argument(help="decisions.jsonl from the `oval audit` page.", show_default=False)],
+    run: RunOpt,
+    output: DestOpt,
+) -> None:
+    """The audit page's decisions.jsonl (accept / reject / needs_fix per record).
+
+    Examples:
+
+        oval import decisions ~/Downloads/decisions.jsonl --run runs/umd -o runs/umd-reviewed
+    """
+    _run("decisions", file, run, output)

@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo-out
 
-.PHONY: install system-deps test lint demo bench clean
+.PHONY: install system-deps test lint demo bench clean label-studio
 
 # Debian packages: libusb, libGL and libEGL for `import open3d`; chromium for the report's browser test.
 system-deps:
@@ -28,6 +28,9 @@ $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
+	# Label Studio's brush RLE codec (tools/review/brush.py); --no-deps: the SDK's pins (opencv < 4.13,
+	# numpy < 2.3) would move the project's, and the codec needs numpy only.
+	$(PY) -m pip install -q --no-deps label-studio-sdk==2.1.2
 	touch $(STAMP)
 
 install: system-deps $(STAMP)
@@ -45,5 +48,17 @@ demo: install
 bench: install
 	$(PY) tools/bench/run_all.py
 
+# A Label Studio server for tests/test_label_studio_server.py, in a venv of its own (about 1 GB, a minute):
+# Django and its pins must not constrain the project's venv. sentry-sdk 3 makes 1.23 die at start.
+LS_VENV := .ls-venv
+LS_STAMP := $(LS_VENV)/.installed
+$(LS_STAMP):
+	$(PYTHON) -m venv $(LS_VENV)
+	$(LS_VENV)/bin/pip install -q --upgrade pip
+	$(LS_VENV)/bin/pip install -q label-studio==1.23.2 'sentry-sdk<3'
+	touch $(LS_STAMP)
+
+label-studio: $(LS_STAMP)
+
 clean:
-	rm -rf $(VENV) $(DEMO_OUT)
+	rm -rf $(VENV) $(LS_VENV) $(DEMO_OUT)

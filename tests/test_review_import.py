@@ -165,6 +165,7 @@ def test_label_studio_import(tmp_path: Path) -> None:
     assert len(got) == len(rows)
     key = lambda t: (t["data"]["item_id"], t["data"]["task"])  # noqa: E731
     f = got[key(fixed)]
+    orig_fixed = {(x["item_id"], x["task"]): x for x in rows}[key(fixed)]
     assert f["status"] == "ok" and np.array_equal(decode_mask(f["mask"]), new_mask)
     assert f["review"] == {
         "source": "label-studio",
@@ -185,6 +186,12 @@ def test_label_studio_import(tmp_path: Path) -> None:
     )
     run_json = load_run_json(dest)
     assert run_json["review"]["counts"]["corrected"] == 1 and run_json["review"]["run"] == str(out.resolve())
+    old = decode_mask(orig_fixed["mask"])
+    want_iou = (old & new_mask).sum() / (old | new_mask).sum()
+    assert run_json["review"]["corrected_mean_iou"] == pytest.approx(want_iou, abs=1e-4)
+    assert run_json["review"]["reviewed"] == 3 and run_json["review"]["accepted_share"] == pytest.approx(
+        1 / 3, abs=1e-4
+    )
     assert run_json["records_by_status"]["rejected"] == 1
     assert run_json["grounding"] == load_run_json(out)["grounding"]  # the rest of run.json is copied
     # The reviewed run is a run: audit and export read it.

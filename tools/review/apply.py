@@ -67,6 +67,10 @@ def same_mask(mask: np.ndarray, rle: dict[str, Any] | None) -> bool:
     return old.shape == mask.shape and bool(np.array_equal(old, mask))
 
 
+def _share(n: int, d: int) -> float | None:
+    return round(n / d, 4) if d else None
+
+
 def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Key, Verdict], what: str) -> dict:
     """Write REVIEWED from OUT's `table` and the verdicts; returns the review summary put into run.json."""
     check_target(run, reviewed)
@@ -83,6 +87,7 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
     sizes = list(zip(table.column("image_height").to_pylist(), table.column("image_width").to_pylist(), strict=True))
     review: list[dict[str, Any]] = []
     counts: Counter = Counter()
+    ious: list[float] = []  # the run's mask against the reviewer's, for every corrected record
     for i, key in enumerate(keys):
         v = verdicts.get(key)
         if v is None:
@@ -103,6 +108,9 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
             elif not v.mask.any():
                 decision = "rejected"
             else:
+                old = decode_mask(masks[i]) if masks[i] is not None else np.zeros_like(v.mask)
+                union = np.logical_or(old, v.mask).sum()
+                ious.append(float(np.logical_and(old, v.mask).sum() / union) if union else 1.0)
                 masks[i], status[i], errors[i], scores[i] = encode_mask(v.mask), Status.OK.value, None, 1.0
         if decision == "rejected":
             status[i] = Status.REJECTED.value
@@ -129,6 +137,10 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
         "run": str(run.resolve()),
         "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "counts": {d: counts.get(d, 0) for d in (*DECISIONS, "unreviewed")},
+        # How good were the pseudo-labels, as far as this review saw them.
+        "reviewed": sum(counts.get(d, 0) for d in DECISIONS),
+        "accepted_share": _share(counts.get("accepted", 0), sum(counts.get(d, 0) for d in DECISIONS)),
+        "corrected_mean_iou": round(float(np.mean(ious)), 4) if ious else None,
     }
     run_json = load_run_json(run) or {}
     run_json["review"] = summary

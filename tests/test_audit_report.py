@@ -320,3 +320,16 @@ def test_cards_sorted_worst_first_with_flags(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     res = CliRunner().invoke(app, ["audit", str(out), "-o", str(tmp_path / "r5"), "--sort", "nope"])
     assert res.exit_code == 2 and "unknown sort" in res.output
+
+
+def test_a_sample_by_quality_is_the_worst(tmp_path: Path) -> None:
+    from test_audit_records import with_quality
+
+    out, _ = write_run(tmp_path)
+    rows = with_quality(out)
+    html = build_report(out, tmp_path / "r", sample=4, progress=False).read_text(encoding="utf-8")
+    worst = sorted(rows, key=lambda r: r["quality"]["score"])[:4]
+    assert [(i, t) for t, i in _order(html)] == [(r["item_id"], r["task"]) for r in worst]
+    assert "(the lowest quality scores)" in html
+    html = build_report(out, tmp_path / "r2", sample=4, progress=False, sort="item").read_text(encoding="utf-8")
+    assert "sampled deterministically" in html

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 from tqdm import tqdm
 
 from schemas.rle import decode_mask
@@ -62,6 +63,17 @@ def select(
     chosen = sample_indices([item_ids[i] for i in keep], [task_col[i] for i in keep], sample)
     picked = [keep[i] for i in chosen]
     return sorted(picked, key=lambda i: (item_ids[i], task_col[i]))
+
+
+def quality_scores(table: pa.Table) -> list[float | None] | None:
+    """Each record's `quality.score`, or None when the run has no quality column (or no score at all)."""
+    if "quality" not in table.column_names or not pa.types.is_struct(table.column("quality").type):
+        return None
+    col = table.column("quality")
+    if col.type.get_field_index("score") < 0:
+        return None
+    scores = pc.struct_field(col, "score").to_pylist()
+    return scores if any(s is not None for s in scores) else None
 
 
 def _prepare_dir(report_dir: Path) -> Path:
@@ -178,7 +190,13 @@ def build_report(
     out_dir, report_dir = Path(out_dir), Path(report_dir)
     table = read_records(out_dir)
     run_json = load_run_json(out_dir)
-    idx = select(table, sample, statuses, tasks)
+    scores = quality_scores(table)
+    worst = sort == "quality" and scores is not None
+    if worst and sample is not None:  # the N worst records, not a hash sample of them
+        matching = select(table, None, statuses, tasks)
+        idx = sorted(matching, key=lambda i: (scores[i] is None, scores[i] or 0.0))[:sample]
+    else:
+        idx = select(table, sample, statuses, tasks)
     rows = table.take(pa.array(idx, pa.int64())).to_pylist() if idx else []
 
     spath = store_path(out_dir, run_json, store)
@@ -192,7 +210,7 @@ def build_report(
     # Rendered in item order (each image read once), shown in the order asked for.
     order, used = sort_rows(rows, sort)
     cards = [cards[i] for i in order]
-    header = _header(table, out_dir, run_json, len(cards), statuses, tasks)
+    header = _header(table, out_dir, run_json, len(cards), statuses, tasks, worst)
     header += [_sort_line(sort, used), _store_line(spath, lookup)]
     html = page_html(
         f"oval audit: {out_dir.name}",
@@ -215,6 +233,7 @@ def _header(
     shown: int,
     statuses: Sequence[str],
     tasks: Sequence[str],
+    worst: bool = False,
 ) -> list[str]:
     """The lines above the summary: what run, what is shown and why, and any inconsistency found."""
     n_match = len(select(table, None, statuses, tasks))
@@ -228,7 +247,13 @@ def _header(
         f"{len(set(table.column('item_id').to_pylist()))} items.",
         f"Showing {shown} of {n_match} records"
         + (f" matching {_h(filters)}" if filters else "")
-        + (" (sampled deterministically by a hash of item_id and task)." if shown < n_match else "."),
+        + (
+            "."
+            if shown >= n_match
+            else " (the lowest quality scores)."
+            if worst
+            else " (sampled deterministically by a hash of item_id and task)."
+        ),
         f"Generated {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}"
         + ("" if run_json is not None else "; the run has no run.json (interrupted?)")
         + ".",

@@ -176,6 +176,7 @@ def test_label_studio_import(tmp_path: Path) -> None:
     }
     r = got[key(rejected)]
     assert r["status"] == "rejected" and r["review"]["note"] == "wrong part" and "wrong part" in r["error"]
+    assert r["mask"] is None and r["grasps"] == [] and r["mask_score"] is None  # no longer a label
     a = got[key(accepted)]
     orig = {(x["item_id"], x["task"]): x for x in rows}[key(accepted)]
     assert a["review"]["decision"] == "accepted" and a["mask"] == orig["mask"] and a["status"] == "ok"
@@ -283,6 +284,7 @@ def test_coco_import(tmp_path: Path) -> None:
     assert _digest(out) == before
     got = _by_key(dest)
     assert got[drop]["status"] == "rejected" and got[drop]["review"]["source"] == "coco:edited.json"
+    assert got[drop]["mask"] is None
     assert "deleted" in got[drop]["review"]["note"]
     want = np.zeros((H, W), bool)
     want[40:60, 40:90] = True

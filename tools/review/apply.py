@@ -2,8 +2,9 @@
 
 A corrected mask replaces the record's (status `ok`, mask_score 1: a person drew it); a "correction" equal
 to the record's mask is an acceptance, and an empty one a rejection; a rejected record gets status
-`rejected`; accepted, needs-fix and unreviewed records keep their status and mask. Every record
-gets a `review` struct saying what decided. Grasps are not recomputed for a corrected mask.
+`rejected` and loses its mask and grasps (it is no label any more; OUT still holds them); accepted,
+needs-fix and unreviewed records keep their status and mask. Every record gets a `review` struct saying
+what decided. Grasps are not recomputed for a corrected mask.
 """
 
 from __future__ import annotations
@@ -84,6 +85,7 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
     status = table.column("status").to_pylist()
     errors = table.column("error").to_pylist()
     scores = table.column("mask_score").to_pylist()
+    grasps = table.column("grasps").to_pylist()
     sizes = list(zip(table.column("image_height").to_pylist(), table.column("image_width").to_pylist(), strict=True))
     review: list[dict[str, Any]] = []
     counts: Counter = Counter()
@@ -112,8 +114,8 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
                 union = np.logical_or(old, v.mask).sum()
                 ious.append(float(np.logical_and(old, v.mask).sum() / union) if union else 1.0)
                 masks[i], status[i], errors[i], scores[i] = encode_mask(v.mask), Status.OK.value, None, 1.0
-        if decision == "rejected":
-            status[i] = Status.REJECTED.value
+        if decision == "rejected":  # no longer a label: no exporter or scorer may take its mask or grasps
+            status[i], masks[i], scores[i], grasps[i] = Status.REJECTED.value, None, None, []
             errors[i] = f"rejected in review ({v.source})" + (f": {v.note}" if v.note else "")
         counts[decision] += 1
         review.append(
@@ -125,6 +127,7 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
         ("status", status),
         ("error", errors),
         ("mask_score", scores),
+        ("grasps", grasps),
         ("review", review),
     ):
         col = RECORD_SCHEMA.field(name)

@@ -272,6 +272,25 @@ def _coco_file(
     return path
 
 
+def _rle_of(rows: int) -> str:
+    """The compressed counts of a rows x W mask: more pixels than an H x W image holds."""
+    m = np.zeros((rows, W), np.uint8)
+    m[5 : rows - 5, 10:20] = 1
+    return mask_utils.encode(np.asfortranarray(m))["counts"].decode("ascii")
+
+
+def test_compressed_counts_match_pycocotools() -> None:
+    from tools.review.coco import compressed_counts
+
+    rng = np.random.default_rng(1)
+    m = (rng.random((H, W)) < 0.3).astype(np.uint8)
+    rle = mask_utils.encode(np.asfortranarray(m))
+    runs = compressed_counts(rle["counts"].decode("ascii"), "t")
+    assert sum(runs) == H * W
+    flat = np.repeat(np.arange(len(runs)) % 2, runs).astype(np.uint8)
+    assert np.array_equal(flat.reshape(W, H).T, m)  # column-major runs, starting with zeros
+
+
 def test_coco_import(tmp_path: Path) -> None:
     out, rows = write_run(tmp_path)
     masked = [(r["item_id"], r["task"]) for r in rows if r["mask"] is not None]
@@ -302,6 +321,8 @@ def test_coco_import(tmp_path: Path) -> None:
         (lambda d: d["annotations"][0].update(image_id=999), "not among the images"),
         (lambda d: d["annotations"][0].update(segmentation={"size": [H, W], "counts": [H * W + 5]}), "sum to"),
         (lambda d: d["annotations"][0].update(segmentation=[[1, 2, 3]]), "at least 3"),
+        (lambda d: d["annotations"][0].update(segmentation={"size": [H, W], "counts": _rle_of(2 * H)}), "sum to"),
+        (lambda d: d["annotations"][0].update(segmentation={"size": [H, W], "counts": "0a\x7f"}), "out of range"),
         (lambda d: d["images"][0].pop("item_id"), "item_id"),
         (lambda d: d["annotations"][0].update(task="cut"), "not in"),
     ):

@@ -67,8 +67,10 @@ def main() -> None:
             t["create project + import tasks"] = time.perf_counter() - s
             s = time.perf_counter()
             want = {}
-            for task in on_server:
-                part = next((r for r in task["predictions"][0]["result"] if r["from_name"] == "part"), None)
+            sent = {(x["data"]["item_id"], x["data"]["task"]): x for x in tasks}
+            for task in on_server:  # the server's task list carries no predictions: take them from tasks.json
+                result = sent[(task["data"]["item_id"], task["data"]["task"])]["predictions"][0]["result"]
+                part = next((r for r in result if r["from_name"] == "part"), None)
                 if part is None:
                     continue
                 h, w = part["original_height"], part["original_width"]

@@ -19,7 +19,8 @@ import numpy as np
 
 from storage.errors import InputError
 
-MAX_PIXELS = 1 << 26  # 67 M pixels: larger images are refused before any decoding
+MAX_PIXELS = 1 << 25  # 33 M pixels: larger images are refused before any decoding
+MAX_BYTES_PER_PIXEL = 5  # the codec's worst case (no run at all) is about 4.1 bytes per pixel
 ON = 128  # a brush pixel is "on" when its alpha is at least this (Label Studio draws 255, edges less)
 
 
@@ -56,7 +57,7 @@ def decode(rle: list[int], height: int, width: int, where: str) -> np.ndarray:
         raise InputError(f"{where}: image size {width}x{height} out of range (at most {MAX_PIXELS} pixels)")
     if not isinstance(rle, list) or len(rle) < 6 or not all(isinstance(v, int) and 0 <= v < 256 for v in rle):
         raise InputError(f"{where}: 'rle' must be a list of byte values (0-255)")
-    if len(rle) > 8 * height * width + 64:
+    if len(rle) > MAX_BYTES_PER_PIXEL * height * width + 64:
         raise InputError(f"{where}: 'rle' has {len(rle)} bytes, more than a {width}x{height} mask can need")
     claimed = int.from_bytes(bytes(rle[:4]), "big")
     if claimed != height * width * 4:

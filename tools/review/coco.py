@@ -21,6 +21,33 @@ from tools.review.files import read_json
 MAX_POLYGON_POINTS = 1 << 20
 
 
+def compressed_counts(text: str, where: str) -> list[int]:
+    """The run lengths of a compressed COCO RLE string (pycocotools' rleFrString, in Python).
+
+    pycocotools' decoder trusts the counts: runs adding up past height*width write past its buffer. So
+    the counts are read and checked here first.
+    """
+    counts: list[int] = []
+    p, n = 0, len(text)
+    while p < n:
+        x, k, more = 0, 0, True
+        while more:
+            if p >= n:
+                raise InputError(f"{where}: RLE counts string ends inside a number")
+            c = ord(text[p]) - 48
+            if not 0 <= c < 64:
+                raise InputError(f"{where}: RLE counts string has a character out of range at {p}")
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p, k = p + 1, k + 1
+            if not more and c & 0x10:
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
+
+
 def _segmentation(seg: Any, h: int, w: int, where: str) -> np.ndarray:
     if isinstance(seg, dict):
         size, counts = seg.get("size"), seg.get("counts")
@@ -31,7 +58,10 @@ def _segmentation(seg: Any, h: int, w: int, where: str) -> np.ndarray:
                 raise InputError(f"{where}: uncompressed RLE counts must be non-negative and sum to {h * w}")
             rle = mask_utils.frPyObjects({"size": [h, w], "counts": counts}, h, w)
         elif isinstance(counts, str):
-            rle = {"size": [h, w], "counts": counts.encode("ascii", "replace")}
+            runs = compressed_counts(counts, where)
+            if any(r < 0 for r in runs) or sum(runs) != h * w:
+                raise InputError(f"{where}: RLE counts must be non-negative and sum to {h * w}")
+            rle = {"size": [h, w], "counts": counts.encode("ascii")}
         else:
             raise InputError(f"{where}: RLE 'counts' must be a string or a list of ints")
         try:

@@ -19,8 +19,10 @@ import numpy as np
 
 from storage.errors import InputError
 
-MAX_PIXELS = 1 << 25  # 33 M pixels: larger images are refused before any decoding
-MAX_BYTES_PER_PIXEL = 5  # the codec's worst case (no run at all) is about 4.1 bytes per pixel
+MAX_PIXELS = 1 << 24  # 16.7 M pixels (4096 x 4096): larger images are refused before any decoding
+# The format's costliest valid encoding: a 1-value run with 16-bit length fields, 27 bits per value, 4 values
+# a pixel. Longer RLEs are refused (the decoder turns every byte into 8 characters of a Python string).
+MAX_BYTES_PER_PIXEL = 14
 ON = 128  # a brush pixel is "on" when its alpha is at least this (Label Studio draws 255, edges less)
 
 

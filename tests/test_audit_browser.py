@@ -160,6 +160,11 @@ def test_review_decisions_in_chromium(tmp_path: Path, page) -> None:
     page.keyboard.press("ArrowLeft")  # now on the fourth card (f moved on); back to the third
     assert "current" in (cards.nth(2).get_attribute("class") or "")
     assert page.inner_text("#decided") == "3"
+    undo = cards.nth(5).locator("button[data-decision=reject]")
+    undo.click()
+    assert page.inner_text("#decided") == "4" and cards.nth(5).get_attribute("data-decision") == "reject"
+    undo.click()  # a second click takes the decision back
+    assert page.inner_text("#decided") == "3" and cards.nth(5).get_attribute("data-decision") == ""
 
     page.reload()
     page.wait_for_load_state("load")

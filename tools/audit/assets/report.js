@@ -44,7 +44,7 @@ function decide(rec, decision) {
   const data = loadDecisions();
   const key = cardKey(rec);
   const note = rec.querySelector("input.note").value;
-  if (data[key] && data[key].decision === decision && !decision) delete data[key];
+  if (decision === null) delete data[key];
   else data[key] = { item_id: rec.dataset.item, task: rec.dataset.task, decision, note, time: new Date().toISOString() };
   saveDecisions(data);
   showDecision(rec, data[key]);
@@ -182,7 +182,8 @@ document.addEventListener("DOMContentLoaded", () => {
     const rec = event.target.closest("article.rec");
     if (!rec) return;
     const button = event.target.closest("button[data-decision]");
-    if (button) decide(rec, button.dataset.decision);
+    // A click on the decision already made takes it back.
+    if (button) decide(rec, button.classList.contains("on") ? null : button.dataset.decision);
     if (!event.target.closest("input, summary, a")) focusCard(rec);
   });
   document.body.addEventListener("change", (event) => {

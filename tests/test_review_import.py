@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import xml.etree.ElementTree as ET
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -374,3 +375,28 @@ def test_decisions_import(tmp_path: Path) -> None:
         write_reviewed(out, tmp_path / "r", load_run(out), read_decisions(path), "decisions")
     with pytest.raises(RunError, match="inside it"):
         write_reviewed(out, out / "records" / "x", load_run(out), {}, "decisions")
+
+
+def test_coco_round_trip_from_oval_export(tmp_path: Path) -> None:
+    """`oval export coco`, one annotation deleted and one repainted, back with `oval import coco`."""
+    out, rows = write_run(tmp_path)
+    path = tmp_path / "coco.json"
+    assert runner.invoke(app, ["export", "coco", str(out), "-o", str(path), "--no-progress"]).exit_code == 0
+    data = json.loads(path.read_text(encoding="utf-8"))
+    images = {img["id"]: img["item_id"] for img in data["images"]}
+    gone = data["annotations"].pop(0)
+    m = np.zeros((H, W), np.uint8)
+    m[60:100, 5:50] = 1
+    data["annotations"][0]["segmentation"]["counts"] = mask_utils.encode(np.asfortranarray(m))["counts"].decode()
+    changed = data["annotations"][0]
+    path.write_text(json.dumps(data), encoding="utf-8")
+    dest = tmp_path / "reviewed"
+    res = runner.invoke(app, ["import", "coco", str(path), "--run", str(out), "-o", str(dest)])
+    assert res.exit_code == 0, res.output
+    got = _by_key(dest)
+    assert got[(images[gone["image_id"]], gone["task"])]["status"] == "rejected"
+    fixed = got[(images[changed["image_id"]], changed["task"])]
+    assert fixed["review"]["decision"] == "corrected" and np.array_equal(decode_mask(fixed["mask"]), m > 0)
+    decided = Counter(r["review"]["decision"] for r in got.values())
+    n_masked = sum(r["mask"] is not None for r in rows)
+    assert decided == {"rejected": 1, "corrected": 1, "accepted": n_masked - 2, None: len(rows) - n_masked}

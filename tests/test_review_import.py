@@ -107,6 +107,8 @@ def test_label_studio_export(tmp_path: Path) -> None:
     want = {(r["item_id"], r["task"]) for r in scored if r["quality"]["score"] <= 0.5 and r["task"] == "grasp"}
     assert {(t["data"]["item_id"], t["data"]["task"]) for t in picked} == want and want
     assert all(isinstance(t["data"]["quality"], float) for t in picked)
+    with pytest.raises(InputError, match="not under the document root"):
+        export_label_studio(out, tmp_path / "ls5", document_root=tmp_path / "elsewhere")
     res = runner.invoke(app, ["export", "label-studio", str(out), "-o", str(tmp_path / "ls4"), "-s", "okay"])
     assert res.exit_code == 2 and "error: no record has status 'okay'" in res.output
 
@@ -332,6 +334,17 @@ def test_coco_import(tmp_path: Path) -> None:
         path.write_text(json.dumps(bad), encoding="utf-8")
         res = runner.invoke(app, ["import", "coco", str(path), "--run", str(out), "-o", str(tmp_path / "r")])
         assert res.exit_code == 2 and match in res.output, (match, res.output)
+
+
+def test_review_files_are_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from tools.review import files
+
+    out, _ = write_run(tmp_path)
+    path = tmp_path / "big.jsonl"
+    path.write_text("\n" * 2000, encoding="utf-8")
+    monkeypatch.setattr(files, "MAX_BYTES", 1000)
+    res = runner.invoke(app, ["import", "decisions", str(path), "--run", str(out), "-o", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "more than the limit of 1000" in res.output
 
 
 def test_decisions_import(tmp_path: Path) -> None:

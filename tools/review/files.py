@@ -9,7 +9,7 @@ from typing import Any
 
 from storage.errors import InputError
 
-MAX_BYTES = int(os.environ.get("OVAL_REVIEW_MAX_BYTES", 2 << 30))  # 2 GiB
+MAX_BYTES = int(os.environ.get("OVAL_REVIEW_MAX_BYTES", 1 << 30))  # 1 GiB
 
 
 def read_text(path: Path, max_bytes: int | None = None) -> str:

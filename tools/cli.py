@@ -10,6 +10,7 @@ from tools.export.cli import app as export_app
 from tools.label_cli import label_command
 from tools.manifest_cli import app as manifest_app
 from tools.presets_cli import presets_command
+from tools.review.cli import app as import_app
 from tools.score.cli import score_app
 from tools.synth.cli import app as synth_app
 
@@ -25,6 +26,7 @@ app = typer.Typer(
 app.command("audit")(audit)
 app.add_typer(cache_app, name="cache")
 app.add_typer(export_app, name="export")
+app.add_typer(import_app, name="import")
 app.command("label")(label_command)
 app.add_typer(manifest_app, name="manifest")
 app.command("presets")(presets_command)

@@ -7,6 +7,7 @@ import typer
 from tools.export.coco import coco
 from tools.export.contact_graspnet import contact_graspnet
 from tools.export.graspnet import graspnet
+from tools.export.label_studio import label_studio
 from tools.export.masks import masks
 from tools.export.planar import cornell, jacquard
 from tools.export.yolo import yolo_seg
@@ -20,3 +21,4 @@ app.command("masks")(masks)
 app.command("cornell")(cornell)
 app.command("jacquard")(jacquard)
 app.command("yolo-seg")(yolo_seg)
+app.command("label-studio")(label_studio)

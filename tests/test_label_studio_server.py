@@ -7,6 +7,7 @@ another binary. Selected by `-m labelstudio`.
 from __future__ import annotations
 
 import json
+import os
 import uuid
 from pathlib import Path
 
@@ -19,8 +20,8 @@ from schemas.rle import decode_mask
 from storage.run_folder import read_records
 from tests.helpers.label_studio import LabelStudioServer, find_binary
 from tools.cli import app
+from tools.export import label_studio_brush as brush
 from tools.export.label_studio import LABEL_CONFIG, export_label_studio
-from tools.review import brush
 
 pytestmark = pytest.mark.labelstudio
 
@@ -30,9 +31,10 @@ BINARY = find_binary()
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory):
     if BINARY is None:
-        pytest.skip(
-            "no Label Studio server: run `make label-studio` (makes ./.ls-venv) or set OVAL_LABEL_STUDIO_BIN"
-        )
+        why = "no Label Studio server: run `make label-studio` (makes ./.ls-venv) or set OVAL_LABEL_STUDIO_BIN"
+        if os.environ.get("CI"):
+            pytest.fail(why)  # `make test` installs it: in CI a missing server is a broken install, not a skip
+        pytest.skip(why)
     root = tmp_path_factory.mktemp("ls-root")
     with LabelStudioServer(BINARY, root) as ls:
         yield ls

@@ -25,8 +25,8 @@ from storage.errors import InputError, RunError
 from storage.run_folder import load_run_json, read_records
 from tools.audit import build_report
 from tools.cli import app
+from tools.export import label_studio_brush as brush
 from tools.export.label_studio import export_label_studio
-from tools.review import brush
 from tools.review.apply import load_run, write_reviewed
 from tools.review.decisions import read_decisions
 

@@ -27,8 +27,8 @@ from bench_audit import _assets, write_run  # noqa: E402
 from schemas.rle import decode_mask  # noqa: E402
 from storage.run_folder import read_records  # noqa: E402
 from tests.helpers.label_studio import LabelStudioServer, find_binary  # noqa: E402
+from tools.export import label_studio_brush as brush  # noqa: E402
 from tools.export.label_studio import export_label_studio  # noqa: E402
-from tools.review import brush  # noqa: E402
 from tools.review.apply import load_run, write_reviewed  # noqa: E402
 from tools.review.label_studio import read_label_studio  # noqa: E402
 

@@ -1,7 +1,7 @@
 """Label Studio export of a run: one task per record, its part mask and object box as a prediction.
 
 Writes DIR/tasks.json (import it into a project) and DIR/label_config.xml (the project's labelling
-config). The mask is a `brushlabels` result in Label Studio's own RLE (tools.review.brush, Label Studio's
+config). The mask is a `brushlabels` result in Label Studio's own RLE (tools.export.label_studio_brush, Label Studio's
 converter code); the box a `rectanglelabels` result in percent of the image. The task data carries the
 item, task, object, part, the LLM's reasons, status and the quality score and flags (when the run has
 them). Images are served by Label Studio's local-files storage: URLs `/data/local-files/?d=<path
@@ -26,7 +26,7 @@ from schemas.rle import decode_mask
 from storage.atomic import atomic_write_text
 from storage.errors import InputError, RunError
 from storage.run_folder import read_records
-from tools.review.brush import encode
+from tools.export.label_studio_brush import encode
 
 COLUMNS = [
     "item_id",

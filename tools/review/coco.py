@@ -14,8 +14,8 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from storage.errors import InputError
+from tools.export.label_studio_brush import MAX_PIXELS
 from tools.review.apply import Key, Verdict
-from tools.review.brush import MAX_PIXELS
 from tools.review.files import read_json
 
 MAX_POLYGON_POINTS = 1 << 20

@@ -16,8 +16,8 @@ import numpy as np
 
 from storage.errors import InputError
 from tools.export.label_studio import NOTE_FROM, PART_FROM, REVIEW_FROM
+from tools.export.label_studio_brush import decode
 from tools.review.apply import Key, Verdict
-from tools.review.brush import decode
 from tools.review.files import read_json
 
 SOURCE = "label-studio"

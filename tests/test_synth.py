@@ -302,3 +302,20 @@ def test_progress_lines(tmp_path):
     synth_umd(tmp_path, 3, seed=0, categories=["pot"], progress=ProgressPrinter(every_s=0.0, echo=lines.append))
     assert len(lines) == 3 and lines[-1].startswith("synth umd: 3/3 frames")
     assert "pot_01_00000002_rgb.jpg" in lines[-1]
+
+
+def test_cli_refuses_a_non_empty_out_unless_overwrite(tmp_path):
+    from tools.cli import app
+
+    out = tmp_path / "data"
+    (out / "tools").mkdir(parents=True)
+    (out / "category_split.txt").write_text("1 mine_01\n")
+    runner = CliRunner()
+    res = runner.invoke(app, ["synth", "umd", str(out), "--scenes", "1", "--categories", "knife"])
+    assert res.exit_code == 2
+    assert "not empty" in res.output and "--overwrite" in res.output and "Traceback" not in res.output
+    assert (out / "category_split.txt").read_text() == "1 mine_01\n", "nothing written"
+    assert not (out / "tools" / "knife_01").exists()
+    res = runner.invoke(app, ["synth", "umd", str(out), "--scenes", "1", "--categories", "knife", "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert (out / "tools" / "knife_01").is_dir() and "knife_01" in (out / "category_split.txt").read_text()

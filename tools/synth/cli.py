@@ -23,9 +23,16 @@ def umd(
     workers: Annotated[int, typer.Option("--workers", "-j", min=1,
                                          help="Render in this many processes (same files; pays off for "
                                               "hundreds of frames on an idle machine).")] = 1,
+    overwrite: Annotated[bool, typer.Option("--overwrite",
+                                            help="Write into a non-empty OUT (files of the same names are "
+                                                 "replaced, the split files rewritten).")] = False,
 ) -> None:
     """Procedural tools with part-affordance labels, ray-cast at UMD's intrinsics, in UMD's file layout."""
-    from tools.synth.umd import ProgressPrinter, resolve_categories, synth_umd
+    from tools.errors import usage_errors
+    from tools.synth.umd import ProgressPrinter, check_out_dir, resolve_categories, synth_umd
+
+    with usage_errors():
+        check_out_dir(out, overwrite)
 
     try:
         cats = resolve_categories(categories.split(",")) if categories.strip() else None

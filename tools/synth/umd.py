@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.vocab import UMD_CATEGORIES
+from storage.errors import RunError
 from tools.synth.render import Rendered, render
 from tools.synth.scene import FrameScene, sample_scene
 from tools.synth.shapes import Part, build_tool
@@ -55,6 +56,16 @@ def resolve_categories(categories: Iterable[str] | None) -> list[str]:
     if not wanted:
         raise ValueError("no categories selected")
     return [c for c in UMD_CATEGORIES if c in set(wanted)]
+
+
+def check_out_dir(out: Path, overwrite: bool) -> None:
+    """A data set is never written over another by accident: OUT must be new or empty unless `overwrite`."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunError(f"output {out} exists and is not a directory")
+    if not overwrite and out.is_dir() and any(out.iterdir()):
+        raise RunError(f"output {out} is not empty: pass --overwrite to write into it (same-named files are "
+                       "replaced and the split files rewritten)")
 
 
 def plan(scenes: int, categories: list[str]) -> list[FrameJob]:

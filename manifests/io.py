@@ -23,6 +23,8 @@ def _split_list(value: Any, path: Path, line: int, column: str) -> Any:
         return value
     text = str(value).strip()
     if not text:
+        if str(value):  # spaces only: a name someone meant to write, not an empty cell
+            raise ManifestError(f"{path}:{line}: column {column!r}: only whitespace in {value!r}")
         return None
     if text.startswith("["):
         try:
@@ -30,7 +32,10 @@ def _split_list(value: Any, path: Path, line: int, column: str) -> Any:
         except json.JSONDecodeError as exc:
             raise ManifestError(f"{path}:{line}: column {column!r}: bad JSON list {text!r}") from exc
     sep = ";" if ";" in text else ","
-    return [x.strip() for x in text.split(sep) if x.strip()]
+    parts = [x.strip() for x in text.split(sep)]
+    if not all(parts):
+        raise ManifestError(f"{path}:{line}: column {column!r}: an empty or whitespace-only entry in {text!r}")
+    return parts
 
 
 def _rows_from_text(path: Path) -> list[dict[str, Any]]:
@@ -48,19 +53,44 @@ def _rows_from_text(path: Path) -> list[dict[str, Any]]:
             obj["__line__"] = n
             rows.append(obj)
     else:
-        import csv
+        rows = _csv_rows(path)
+    return rows
 
-        with path.open(newline="") as fh:
-            for n, rec in enumerate(csv.DictReader(fh), start=2):
-                rec = {k: (v if v != "" else None) for k, v in rec.items()}
-                rec["__line__"] = n
+
+def _csv_rows(path: Path) -> list[dict[str, Any]]:
+    """CSV rows as dicts; a row with more or fewer cells than the header (e.g. an unclosed quote) is an
+    error naming its line."""
+    import csv
+
+    rows: list[dict[str, Any]] = []
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader, None)
+            if header is None:
+                return rows
+            start = reader.line_num + 1
+            for cells in reader:
+                line, start = start, reader.line_num + 1
+                if not cells:
+                    continue
+                if len(cells) != len(header):
+                    raise ManifestError(
+                        f"{path}:{line}: {len(cells)} cell(s), the header has {len(header)} "
+                        "(a stray comma or an unclosed quote?)"
+                    )
+                rec: dict[str, Any] = {k: (v if v != "" else None) for k, v in zip(header, cells, strict=True)}
+                rec["__line__"] = line
                 rows.append(rec)
+        except csv.Error as exc:
+            raise ManifestError(f"{path}:{reader.line_num}: malformed CSV: {exc}") from exc
     return rows
 
 
 def _coerce(rows: list[dict[str, Any]], path: Path) -> pa.Table:
     names = set(MANIFEST_SCHEMA.names)
-    out = []
+    out: list[dict[str, Any]] = []
+    lines: list[int] = []
     for row in rows:
         line = row.pop("__line__")
         unknown = set(row) - names
@@ -76,11 +106,35 @@ def _coerce(rows: list[dict[str, Any]], path: Path) -> pa.Table:
                 raise ManifestError(f"{path}:{line}: column 'intrinsics' must be 4 numbers") from exc
             if len(row["intrinsics"]) != 4:
                 raise ManifestError(f"{path}:{line}: column 'intrinsics' must be 4 numbers fx,fy,cx,cy")
+        for col in ("item_id", "rgb_path"):
+            if row.get(col) is None or (isinstance(row[col], str) and not row[col].strip()):
+                raise ManifestError(f"{path}:{line}: empty {col}")
         out.append({n: row.get(n) for n in MANIFEST_SCHEMA.names})
+        lines.append(line)
     try:
         return pa.Table.from_pylist(out, schema=MANIFEST_SCHEMA)
-    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+    except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError) as exc:
+        for row, line in zip(out, lines, strict=True):  # find the row: one bad line names itself
+            try:
+                pa.Table.from_pylist([row], schema=MANIFEST_SCHEMA)
+            except (pa.ArrowInvalid, pa.ArrowTypeError, ValueError) as row_exc:
+                raise ManifestError(f"{path}:{line}: a value has the wrong type: {row_exc}") from exc
         raise ManifestError(f"{path}: {exc}") from exc
+
+
+def _check_names(where: str, tasks: list[str | None], objects: list[str | None] | None) -> None:
+    """No blank task or object name, and no task twice in another case ("grasp" and "Grasp" would give two
+    records of one affordance)."""
+    for kind, names in (("task", tasks), ("object name", objects or [])):
+        for name in names:
+            if name is None or not name.strip():
+                raise ManifestError(f"{where}: an empty or whitespace-only {kind} in {names}")
+    seen: dict[str, str] = {}
+    for task in tasks:
+        key = task.strip().casefold()  # type: ignore[union-attr]  # None was refused above
+        if key in seen:
+            raise ManifestError(f"{where}: task {task!r} repeats {seen[key]!r} in another case or spacing")
+        seen[key] = task  # type: ignore[assignment]
 
 
 def validate(table: pa.Table, path: Path | str) -> pa.Table:
@@ -99,17 +153,18 @@ def validate(table: pa.Table, path: Path | str) -> pa.Table:
     except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
         raise ManifestError(f"{path}: columns do not match the manifest schema: {exc}") from exc
     ids = table.column("item_id").to_pylist()
-    for row, (item_id, rgb, tasks) in enumerate(
-        zip(ids, table.column("rgb_path").to_pylist(), table.column("tasks").to_pylist(), strict=True), start=1
-    ):
-        if not item_id:
+    columns = (ids, table.column("rgb_path").to_pylist(), table.column("tasks").to_pylist(),
+               table.column("objects").to_pylist())
+    for row, (item_id, rgb, tasks, objects) in enumerate(zip(*columns, strict=True), start=1):
+        if not item_id or not item_id.strip():
             raise ManifestError(f"{path}: row {row}: empty item_id")
-        if not rgb:
+        if not rgb or not rgb.strip():
             raise ManifestError(f"{path}: row {row} ({item_id}): empty rgb_path")
         if not tasks:
             raise ManifestError(f"{path}: row {row} ({item_id}): no tasks")
         if len(set(tasks)) != len(tasks):
             raise ManifestError(f"{path}: row {row} ({item_id}): a task is listed twice in {tasks}")
+        _check_names(f"{path}: row {row} ({item_id})", tasks, objects)
     dupes = [i for i, c in Counter(ids).items() if c > 1]
     if dupes:
         first = dupes[0]

@@ -168,3 +168,43 @@ def test_a_task_listed_twice_is_an_error(tmp_path):
     path.write_text('{"item_id": "a", "rgb_path": "x.jpg", "tasks": ["grasp", "grasp"]}\n')
     with pytest.raises(ManifestError, match=r"row 1 \(a\): a task is listed twice"):
         read_manifest(path)
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("extra.csv", 'item_id,rgb_path,tasks\na,a.jpg,grasp\nb,b.jpg,grasp,stray\n',
+         r"extra\.csv:3: 4 cell\(s\), the header has 3"),
+        ("quote.csv", 'item_id,rgb_path,tasks\na,a.jpg,grasp\n"b,b.jpg,grasp\nc,c.jpg,grasp\n', r"quote\.csv:3: "),
+        ("short.csv", 'item_id,rgb_path,tasks\na,a.jpg\n', r"short\.csv:2: 2 cell\(s\)"),
+        ("norgb.csv", 'item_id,rgb_path,tasks\na,,grasp\n', r"norgb\.csv:2: empty rgb_path"),
+        ("bad.jsonl", '{"item_id": "a", "rgb_path": "a.jpg", "tasks": ["grasp"]}\n{"item_id": "b",\n',
+         r"bad\.jsonl:2: not a JSON object"),
+        ("type.jsonl", '{"item_id": "a", "rgb_path": "a.jpg", "tasks": ["grasp"]}\n'
+                       '{"item_id": 7, "rgb_path": "b.jpg", "tasks": ["grasp"]}\n', r"type\.jsonl:2: .*wrong type"),
+        ("blank.csv", 'item_id,rgb_path,tasks,objects\na,a.jpg,grasp,"   "\n', r"blank\.csv:2: column 'objects'"),
+        ("blank2.csv", 'item_id,rgb_path,tasks,objects\na,a.jpg,grasp,"mug; ;cup"\n', r"blank2\.csv:2: column"),
+        ("blank.jsonl", '{"item_id": "a", "rgb_path": "a.jpg", "tasks": ["grasp"], "objects": ["mug", " "]}\n',
+         r"row 1 \(a\): an empty or whitespace-only object name"),
+        ("blanktask.jsonl", '{"item_id": "a", "rgb_path": "a.jpg", "tasks": ["grasp", "  "]}\n',
+         r"row 1 \(a\): an empty or whitespace-only task"),
+        ("case.csv", 'item_id,rgb_path,tasks\na,a.jpg,grasp\nb,b.jpg,"grasp;Grasp"\n',
+         r"case\.csv: row 2 \(b\): task 'Grasp' repeats 'grasp' in another case"),
+        ("case.jsonl", '{"item_id": "a", "rgb_path": "a.jpg", "tasks": ["cut", "CUT "]}\n',
+         r"row 1 \(a\): task 'CUT '"),
+    ],
+)
+def test_a_malformed_manifest_row_is_an_error_naming_it(tmp_path, name, text, message):
+    (tmp_path / name).write_text(text)
+    with pytest.raises(ManifestError, match=message):
+        read_manifest(tmp_path / name)
+
+
+def test_manifest_usage_errors_exit_2_on_one_line(tmp_path):
+    from tests.helpers.umd_data import run_oval
+
+    bad = tmp_path / "m.csv"
+    bad.write_text('item_id,rgb_path,tasks\na,a.jpg,"grasp;Grasp"\n')
+    res = run_oval(["label", str(bad), "-o", str(tmp_path / "out"), "--no-progress"])
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.startswith("error: ") and "row 1 (a)" in res.stderr

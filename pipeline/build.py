@@ -66,7 +66,7 @@ def build_stage(name: str, config: RunConfig, out: Path, grounder: Grounder | No
         grounder = build_grounder(config, out)
     if name == "detect":
         detector = DETECTORS.create(config.detector.backend, **config.detector.options)
-        return DetectStage(detector, backend_specs(config), config.detector.vocabulary)
+        return DetectStage(detector, backend_specs(config), config.detector.vocabulary, config.run.max_image_pixels)
     if name == "ground":
         return GroundStage(grounder, config.grounding.mode)
     if name == "segment":

@@ -23,6 +23,7 @@ class RunSection:
     ray_address: str = ""  # "" = RAY_ADDRESS or a local instance
     fuse_cpu_stages: bool = True  # consecutive CPU-only stages share one actor pool
     progress: bool = True
+    max_image_pixels: int = 40_000_000  # an image (rgb, depth, label) over this many pixels is bad_input
 
 
 @dataclass
@@ -72,6 +73,7 @@ _CHECKS = {
     ("run", "workers"): lambda v: v >= 1,
     ("run", "batch_size"): lambda v: v >= 1,
     ("run", "limit"): lambda v: v >= 0,
+    ("run", "max_image_pixels"): lambda v: 1 <= v <= 10**10,
     ("grounding", "max_reprompts"): lambda v: v >= 0,
     ("grounding", "mode"): lambda v: v in ("full", "no_reprompt", "vlm_only"),
 }

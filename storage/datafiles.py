@@ -1,13 +1,25 @@
 """Reading a work item's files. Every failure is an InputError that names the file.
 
+Hostile or careless files are bounded before anything is decoded: every image's pixel count is read
+from its header and refused over the pixel limit (`[run] max_image_pixels`, default 40 MP), so a
+20000x20000 PNG of a few hundred KB never becomes a 1.2 GB array. The limit is a setting of this module
+(`set_max_image_pixels`), explicit and per process: the detect stage, through which every item enters a
+run, sets it from the config in its worker (`DetectStage.setup`) and checks each item's rgb, depth and
+label headers before decoding any of them; loaders in other processes use the setting in force there
+(the default unless set).
+
+Depth is a 16-bit single-channel PNG in millimetres or a 32-bit float single-channel TIFF in metres;
+anything else (an 8-bit PNG would be read as millimetres and give nonsense heights) is refused.
+
 Several stages read the same files of an item (the detector, the segmenter and the grasp planner);
 a small per-process cache of decoded files, keyed by path, size and mtime, keeps that to one decode.
-Callers get a copy, so they may change it.
+The cache is bounded in entries and in bytes. Callers get a copy, so they may change it.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -20,23 +32,80 @@ from storage.errors import InputError
 
 _UMD_IDS = np.array([0, *UMD_AFFORDANCES], dtype=np.int64)
 
+DEFAULT_MAX_IMAGE_PIXELS = 40_000_000
+_max_image_pixels = DEFAULT_MAX_IMAGE_PIXELS
 
-_CACHE_SIZE = 24
+CACHE_ENTRIES = 24
+CACHE_BYTES = 256 * 1024 * 1024
 _cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_cache_bytes = 0
+
+# Depth formats, by the PIL mode of the file's header: 16-bit integers (millimetres) or 32-bit floats (metres).
+_DEPTH_MM_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
+_DEPTH_M_MODES = ("F",)
+
+
+def set_max_image_pixels(limit: int) -> None:
+    """The pixel limit of this process's loaders (`[run] max_image_pixels`)."""
+    global _max_image_pixels
+    if not isinstance(limit, int) or isinstance(limit, bool) or limit < 1:
+        raise ValueError(f"max_image_pixels must be a positive integer, got {limit!r}")
+    _max_image_pixels = limit
+
+
+def max_image_pixels() -> int:
+    return _max_image_pixels
 
 
 def _cached(kind: str, p: Path, decode: Callable[[Path], np.ndarray]) -> np.ndarray:
+    global _cache_bytes
     st = os.stat(p)
     key = (kind, str(p), st.st_size, st.st_mtime_ns)
     hit = _cache.get(key)
     if hit is None:
         hit = decode(p)
-        _cache[key] = hit
-        if len(_cache) > _CACHE_SIZE:
-            _cache.popitem(last=False)
+        if hit.nbytes <= CACHE_BYTES:
+            _cache[key] = hit
+            _cache_bytes += hit.nbytes
+            while len(_cache) > CACHE_ENTRIES or _cache_bytes > CACHE_BYTES:
+                _cache_bytes -= _cache.popitem(last=False)[1].nbytes
     else:
         _cache.move_to_end(key)
     return hit.copy()
+
+
+def cache_stats() -> tuple[int, int]:
+    """(entries, bytes) held by this process's decode cache."""
+    return len(_cache), _cache_bytes
+
+
+def clear_cache() -> None:
+    global _cache_bytes
+    _cache.clear()
+    _cache_bytes = 0
+
+
+def image_header(p: Path, what: str, limit: int | None = None) -> tuple[int, int, str]:
+    """(width, height, PIL mode) from the file's header, without decoding it; an image over the pixel
+    limit is an InputError naming the file and its size."""
+    from PIL import Image, UnidentifiedImageError
+
+    limit = _max_image_pixels if limit is None else limit
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(p) as img:
+                (w, h), mode = img.size, img.mode
+    except Image.DecompressionBombError as exc:  # Pillow's own bound (over ~179 MP) is also ours
+        raise InputError(f"{what} file {p} is too large to decode (limit {limit} pixels): {exc}") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise InputError(f"{what} file is not a readable image: {p}") from exc
+    if w * h > limit:
+        raise InputError(
+            f"{what} file {p} is {w}x{h} ({w * h / 1e6:.1f} MP), over the limit of {limit} pixels "
+            "([run] max_image_pixels)"
+        )
+    return w, h, mode
 
 
 def _exists(path: str | None, what: str) -> Path:
@@ -54,6 +123,7 @@ def load_rgb(path: str | None) -> np.ndarray:
 
 
 def _decode_rgb(p: Path) -> np.ndarray:
+    image_header(p, "rgb")
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
         raise InputError(f"rgb file is not a readable image: {p}")
@@ -61,17 +131,39 @@ def _decode_rgb(p: Path) -> np.ndarray:
 
 
 def load_depth(path: str | None, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """HxW float32 metres from a uint16 millimetre PNG; 0 (no reading) stays 0."""
+    """HxW float32 metres from a uint16 millimetre PNG or a float32 metre TIFF; 0 (no reading) stays 0, as
+    do NaN and infinite readings."""
     raw = _cached("depth", _exists(path, "depth"), _decode_depth)
     if shape is not None and raw.shape != tuple(shape):
         raise InputError(f"depth {path} is {raw.shape[1]}x{raw.shape[0]}, the rgb is {shape[1]}x{shape[0]}")
-    return raw.astype(np.float32) / 1000.0
+    if raw.dtype == np.uint16:
+        return raw.astype(np.float32) / 1000.0
+    return np.where(np.isfinite(raw), raw, 0).astype(np.float32)
+
+
+def _depth_format_error(p: Path | str, mode: str) -> InputError:
+    return InputError(
+        f"depth file {p} is a {mode!r} image: depth must be a 16-bit single-channel PNG in millimetres "
+        "or a 32-bit float single-channel TIFF in metres"
+    )
+
+
+def _check_depth_mode(p: Path | str, mode: str) -> None:
+    suffix = Path(p).suffix.lower()
+    if mode in _DEPTH_MM_MODES and suffix == ".png":
+        return
+    if mode in _DEPTH_M_MODES and suffix in (".tif", ".tiff"):
+        return
+    raise _depth_format_error(p, mode)
 
 
 def _decode_depth(p: Path) -> np.ndarray:
+    _check_depth_mode(p, image_header(p, "depth")[2])
     raw = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH)
     if raw is None or raw.ndim != 2:
         raise InputError(f"depth file is not a single-channel image: {p}")
+    if raw.dtype not in (np.uint16, np.float32):
+        raise _depth_format_error(p, str(raw.dtype))
     return raw
 
 
@@ -86,10 +178,17 @@ def load_label(path: str | None, shape: tuple[int, int] | None = None) -> np.nda
 
 def _decode_label(p: Path) -> np.ndarray:
     if p.suffix == ".mat":
-        from scipy.io import loadmat
+        from scipy.io import loadmat, whosmat
 
         try:
+            sizes = {name: shape for name, shape, _ in whosmat(str(p))}  # headers only
+            pixels = int(np.prod(sizes.get("gt_label", (0,)), dtype=np.int64))
+            if pixels > _max_image_pixels:
+                raise InputError(f"label file {p}: gt_label is {sizes['gt_label']}, over the limit of "
+                                 f"{_max_image_pixels} pixels ([run] max_image_pixels)")
             data = loadmat(str(p))
+        except InputError:
+            raise
         except Exception as exc:  # noqa: BLE001 - scipy raises many types for a broken file
             raise InputError(f"label file {p} cannot be read: {type(exc).__name__}: {exc}") from exc
         if "gt_label" not in data:
@@ -103,6 +202,7 @@ def _decode_label(p: Path) -> np.ndarray:
             raise InputError(f"label file {p}: unknown label id(s) {bad.tolist()[:8]} (UMD ids are 0-7)")
         label = label.astype(np.uint8)
     else:
+        image_header(p, "label")
         label = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if label is None:
             raise InputError(f"label file is not a readable image: {p}")
@@ -110,17 +210,18 @@ def _decode_label(p: Path) -> np.ndarray:
 
 
 def check_depth(path: str | None, shape: tuple[int, int]) -> None:
-    """Cheap check of a depth file from its header (no decode): it exists, opens, is single-channel, and
-    has the rgb's size."""
-    from PIL import Image, UnidentifiedImageError
-
+    """Cheap check of a depth file from its header (no decode): it exists, opens, is within the pixel
+    limit, is 16-bit (PNG, mm) or float (TIFF, m) single-channel, and has the rgb's size."""
     p = _exists(path, "depth")
-    try:
-        with Image.open(p) as img:
-            (w, h), bands = img.size, len(img.getbands())
-    except (UnidentifiedImageError, OSError) as exc:
-        raise InputError(f"depth file is not a readable image: {path}") from exc
-    if bands != 1:
+    w, h, mode = image_header(p, "depth")
+    if mode not in (*_DEPTH_MM_MODES, *_DEPTH_M_MODES) and mode not in ("L", "P", "1"):
         raise InputError(f"depth file is not a single-channel image: {path}")
+    _check_depth_mode(p, mode)
     if (h, w) != tuple(shape):
         raise InputError(f"depth {path} is {w}x{h}, the rgb is {shape[1]}x{shape[0]}")
+
+
+def check_image(path: str | None, what: str, limit: int | None = None) -> tuple[int, int]:
+    """(height, width) of an image file from its header, refusing one over the pixel limit (no decode)."""
+    w, h, _ = image_header(_exists(path, what), what, limit)
+    return h, w

@@ -8,7 +8,14 @@ from schemas.record import new_record
 from schemas.status import Status
 from stages.base import Batch, Row, Stage, fail
 from stages.detect.base import Detector, DetectRequest
-from storage.datafiles import check_depth, load_label, load_rgb
+from storage.datafiles import (
+    DEFAULT_MAX_IMAGE_PIXELS,
+    check_depth,
+    check_image,
+    load_label,
+    load_rgb,
+    set_max_image_pixels,
+)
 from storage.errors import InputError, ItemError
 
 
@@ -23,14 +30,23 @@ def check_inputs(item: Row, shape: tuple[int, int]) -> None:
 class DetectStage(Stage):
     name = "detect"
 
-    def __init__(self, detector: Detector, backends: dict[str, str], vocabulary: list[str] | tuple[str, ...] = ()):
+    def __init__(
+        self,
+        detector: Detector,
+        backends: dict[str, str],
+        vocabulary: list[str] | tuple[str, ...] = (),
+        max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS,
+    ):
         self.detector = detector
+        self.max_image_pixels = max_image_pixels
         self.resources = detector.resources
         self.backends = backends
         self.vocabulary = list(vocabulary)
         self._info: dict = {}
 
     def setup(self) -> None:
+        # The limit of this worker's loaders (storage.datafiles), set where the items enter the run.
+        set_max_image_pixels(self.max_image_pixels)
         self.detector.setup()
         self._info = {"detector": self.detector.info()}
 
@@ -58,8 +74,9 @@ class DetectStage(Stage):
         for recs in groups.values():
             first = recs[0]
             try:
+                # Every file's header first (size, pixel limit, format): nothing is decoded for a bad item.
+                check_inputs(first, check_image(first["rgb_path"], "rgb", self.max_image_pixels))
                 image = load_rgb(first["rgb_path"])
-                check_inputs(first, image.shape[:2])
                 names = list(first.get("objects") or self.vocabulary)
                 if not names:
                     raise InputError(

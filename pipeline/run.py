@@ -23,7 +23,16 @@ from pipeline.records import finalize
 from pipeline.summary import git_revision, package_versions, record_stats
 from stages.base import Resources
 from storage.errors import RunError, SpecError
-from storage.run_folder import LOCK_FILE, RunFolder, load_run_json, write_run_json, write_shard, written_keys
+from storage.run_folder import (
+    LOCK_FILE,
+    RunFolder,
+    backends_on_disk,
+    load_run_json,
+    quarantine_bad_shards,
+    write_run_json,
+    write_shard,
+    written_keys,
+)
 
 _SPEC_ERROR_LINE = re.compile(r"storage\.errors\.SpecError: ([^\n]+)")
 
@@ -72,15 +81,23 @@ def check_out_dir(out: Path, resume: bool) -> None:
 
 
 def check_same_backends(out: Path, config: RunConfig) -> None:
-    """--resume continues a run; records of other backends would be mixed in silently, so refuse."""
-    previous = load_run_json(out)
-    if previous is None:
-        return
-    before = previous.get("backends")
+    """--resume continues a run; records of other backends would be mixed in silently, so refuse. The
+    shards themselves are the evidence (each record names its backends), run.json only a second witness:
+    a lost run.json cannot let a resume mix backends."""
     now = backend_specs(config)
+    previous = load_run_json(out)
+    before = (previous or {}).get("backends")
     if before and before != now:
-        changed = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in now if before.get(k) != now.get(k))
-        raise RunError(f"--resume with other backends than the run in {out} ({changed}): use a new output folder")
+        raise RunError(f"--resume with other backends than the run in {out} ({_changes(before, now)}): "
+                       "use a new output folder")
+    for found, shard in backends_on_disk(out):
+        if found != now:
+            raise RunError(f"--resume with other backends than the records in {shard} ({_changes(found, now)}): "
+                           "use a new output folder")
+
+
+def _changes(before: dict[str, Any], now: dict[str, str]) -> str:
+    return ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in now if before.get(k) != now.get(k))
 
 
 @contextmanager
@@ -109,10 +126,11 @@ def label(
     if config.run.limit:
         items = items.slice(0, config.run.limit)
     resources = validate_backends(config, out)
-    if resume:
-        check_same_backends(out, config)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
+        if resume:
+            quarantine_bad_shards(out)  # under the lock: no other run is writing these shards
+            check_same_backends(out, config)
         return _label(manifest_path, out, config, resume, progress, items, resources)
 
 

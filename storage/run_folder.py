@@ -6,6 +6,7 @@
       run.json                         the run summary (config, backends, versions, counts)
       .lock                            held (flock) by the one `oval label` writing this folder
       prompt-store/                    the per-run prompt store, when the run keeps one there
+      quarantine/                      shards `--resume` found unreadable, moved aside (their items relabelled)
 
 Every reader of a run (pipeline resume, score, audit, export) goes through this module.
 """
@@ -13,7 +14,9 @@ Every reader of a run (pipeline resume, score, audit, export) goes through this 
 from __future__ import annotations
 
 import json
+import sys
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +32,7 @@ RECORDS_DIR = "records"
 RUN_JSON = "run.json"
 LOCK_FILE = ".lock"
 PROMPT_STORE_DIR = "prompt-store"
+QUARANTINE_DIR = "quarantine"
 SHARD_PREFIX = "shard-"
 SHARD_GLOB = f"{SHARD_PREFIX}*.parquet"
 KEY_COLUMNS = ("item_id", "task")
@@ -59,6 +63,10 @@ class RunFolder:
     @property
     def prompt_store(self) -> Path:
         return self.root / PROMPT_STORE_DIR
+
+    @property
+    def quarantine(self) -> Path:
+        return self.root / QUARANTINE_DIR
 
     def new_shard_path(self) -> Path:
         return self.records / f"{SHARD_PREFIX}{uuid.uuid4().hex}.parquet"
@@ -101,19 +109,80 @@ def _empty(columns: list[str] | None) -> pa.Table:
     return pa.table({c: _null_column(c, 0) for c in columns})
 
 
+@dataclass(frozen=True)
+class BadShard:
+    path: Path
+    reason: str
+
+
+_STRING_TYPES = (pa.string(), pa.large_string())
+
+
+def _type_problem(schema: pa.Schema) -> str | None:
+    """A column whose type is not the record schema's (e.g. item_id as int64), or None."""
+    for field in schema:
+        if field.name not in RECORD_SCHEMA.names or pa.types.is_null(field.type):
+            continue
+        want = RECORD_SCHEMA.field(field.name).type
+        if field.type.equals(want):
+            continue
+        if want in _STRING_TYPES and field.type in _STRING_TYPES:
+            continue
+        if want in _STRING_TYPES or field.type in _STRING_TYPES:  # numbers cast to text silently: refuse
+            return f"column '{field.name}' is {field.type}, records have {want}"
+        try:
+            pa.array([], field.type).cast(want)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError):
+            return f"column '{field.name}' is {field.type}, records have {want}"
+    return None
+
+
+def _read_shard(path: Path, columns: list[str] | None, required: tuple[str, ...]) -> pa.Table:
+    """One shard, its columns in the record schema's types; a RunError naming it when it is unreadable
+    (truncated, not Parquet), lacks a required column, or has a column of another type."""
+    try:
+        schema = pq.read_schema(path)
+        cols = None if columns is None else [c for c in columns if c in schema.names]
+        table = pq.read_table(path, columns=cols)
+    except (pa.ArrowException, OSError) as exc:
+        raise RunError(f"record shard {path} cannot be read: {exc}") from exc
+    problem = _type_problem(table.schema)
+    if problem is not None:
+        raise RunError(f"record shard {path}: {problem}")
+    for col in required:
+        if (columns is None or col in columns) and col not in table.column_names:
+            raise RunError(f"record shard {path} has no '{col}' column")
+    for i, field in enumerate(table.schema):
+        if field.name in RECORD_SCHEMA.names and not field.type.equals(RECORD_SCHEMA.field(field.name).type):
+            target = RECORD_SCHEMA.field(field.name).type
+            try:
+                table = table.set_column(i, pa.field(field.name, target), table.column(i).cast(target))
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+                raise RunError(f"record shard {path}: column '{field.name}' cannot be read as {target}: {exc}") from exc
+    return table
+
+
+def warn_skipped(bad: BadShard) -> None:
+    print(f"warning: skipped record shard {bad.path}: {bad.reason}", file=sys.stderr)
+
+
 def read_records(
     out: str | Path,
     columns: list[str] | None = None,
     *,
     must_exist: bool = True,
     required: tuple[str, ...] = REQUIRED_COLUMNS,
+    skip_bad: bool = False,
+    on_skip: Callable[[BadShard], None] = warn_skipped,
 ) -> pa.Table:
     """Every record of a run as one table; shards written by different versions are merged by column name.
 
     `columns` restricts what is read (a column a shard lacks comes back as nulls); a shard lacking one of
     `required` (among those asked for) is an error naming it. With `must_exist` (readers of a finished run)
     a missing folder or one without shards is a RunError; without it (a run starting or resuming) the
-    answer is an empty table.
+    answer is an empty table. A shard that cannot be read (truncated, garbage, a column of another type)
+    is a RunError naming it, or with `skip_bad` is left out and passed to `on_skip` (default: a warning
+    line on stderr naming it).
     """
     folder = RunFolder(out)
     if must_exist:
@@ -122,22 +191,19 @@ def read_records(
         if not folder.records.is_dir():
             raise RunError(f"{folder.root} has no {RECORDS_DIR}/ directory: is it the output of `oval label`?")
     paths = folder.shard_paths()
-    if not paths:
-        if must_exist:
-            raise RunError(f"{folder.records} holds no .parquet record shards ({SHARD_GLOB})")
-        return _empty(columns)
     tables = []
     for path in paths:
         try:
-            names = pq.read_schema(path).names
-            cols = None if columns is None else [c for c in columns if c in names]
-            table = pq.read_table(path, columns=cols)
-        except (pa.ArrowException, OSError) as exc:
-            raise RunError(f"record shard {path} cannot be read: {exc}") from exc
-        for col in required:
-            if (columns is None or col in columns) and col not in table.column_names:
-                raise RunError(f"record shard {path} has no '{col}' column")
-        tables.append(table)
+            tables.append(_read_shard(path, columns, required))
+        except RunError as exc:
+            if not skip_bad:
+                raise
+            on_skip(BadShard(path, str(exc).removeprefix(f"record shard {path}").lstrip(": ")))
+    if not tables:
+        if must_exist:
+            what = "no readable" if paths else "no"
+            raise RunError(f"{folder.records} holds {what} .parquet record shards ({SHARD_GLOB})")
+        return _empty(columns)
     table = pa.concat_tables(tables, promote_options="default")
     if columns is not None:
         for col in columns:
@@ -145,6 +211,47 @@ def read_records(
                 table = table.append_column(col, _null_column(col, table.num_rows))
         table = table.select(columns)
     return table
+
+
+def bad_shards(out: str | Path) -> list[BadShard]:
+    """The shards of a run that cannot be read whole (every column is read, so this costs a full read)."""
+    found: list[BadShard] = []
+    read_records(out, must_exist=False, skip_bad=True, on_skip=found.append)
+    return found
+
+
+def quarantine_bad_shards(out: str | Path) -> list[BadShard]:
+    """Move every unreadable shard to OUT/quarantine/ (nothing is deleted), with one line on stderr for
+    each; their items have no record any more, so a resumed run labels them again."""
+    folder = RunFolder(out)
+    moved = []
+    for bad in bad_shards(out):
+        folder.quarantine.mkdir(exist_ok=True)
+        dest = folder.quarantine / bad.path.name
+        if dest.exists():
+            dest = dest.with_name(f"{dest.stem}-{uuid.uuid4().hex[:8]}{dest.suffix}")
+        bad.path.replace(dest)
+        print(f"warning: record shard {bad.path} is unreadable ({bad.reason}): moved to {dest}; "
+              "its items are labelled again", file=sys.stderr)
+        moved.append(BadShard(dest, bad.reason))
+    return moved
+
+
+def backends_on_disk(out: str | Path) -> list[tuple[dict[str, str], Path]]:
+    """Each distinct `backends` value the records on disk were written with, and a shard that has it."""
+    seen: dict[str, tuple[dict[str, str], Path]] = {}
+    for path in RunFolder(out).shard_paths():
+        table = _read_shard(path, ["backends"], ())
+        if "backends" not in table.column_names:
+            continue
+        col = table.column("backends").combine_chunks()
+        col = col.filter(col.is_valid())
+        if len(col) == 0:
+            continue
+        flat = pa.Table.from_arrays(col.flatten(), names=[f.name for f in col.type])
+        for value in flat.group_by(flat.column_names).aggregate([]).to_pylist():
+            seen.setdefault(json.dumps(value, sort_keys=True), (value, path))
+    return list(seen.values())
 
 
 def written_keys(out: str | Path) -> set[tuple[str, str]]:

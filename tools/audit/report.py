@@ -171,7 +171,7 @@ def build_report(
     `with_gt`, a record whose manifest row has ground truth gets its outline and the mask's IoU.
     """
     out_dir, report_dir = Path(out_dir), Path(report_dir)
-    table = read_records(out_dir)
+    table = read_records(out_dir, skip_bad=True)
     run_json = load_run_json(out_dir)
     idx = select(table, sample, statuses, tasks)
     rows = table.take(pa.array(idx, pa.int64())).to_pylist() if idx else []

@@ -186,7 +186,7 @@ def export_coco(
     image_root: Path | None = None,
 ) -> dict:
     """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict."""
-    data = coco_dataset(read_records(Path(out_dir), COLUMNS), categories, progress, image_root)
+    data = coco_dataset(read_records(Path(out_dir), COLUMNS, skip_bad=True), categories, progress, image_root)
     atomic_write_text(Path(out_path), json.dumps(data))
     return data
 

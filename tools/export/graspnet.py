@@ -52,7 +52,7 @@ def friction_score(min_friction: np.ndarray) -> np.ndarray:
 
 def grasp_records(out_dir: Path) -> list[dict[str, Any]]:
     """Records that carry grasps, sorted by (item_id, task); duplicates of a key are an error."""
-    rows = read_records(Path(out_dir), COLUMNS).to_pylist()
+    rows = read_records(Path(out_dir), COLUMNS, skip_bad=True).to_pylist()
     rows = sorted((r for r in rows if r["grasps"]), key=lambda r: (r["item_id"], r["task"]))
     for a, b in zip(rows, rows[1:], strict=False):
         if (a["item_id"], a["task"]) == (b["item_id"], b["task"]):

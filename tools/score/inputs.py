@@ -66,7 +66,7 @@ def read_records(out_dir: Path) -> pa.Table:
     """The records of a run (the columns scoring needs)."""
     try:
         return run_folder.read_records(out_dir, list(RECORD_COLUMNS),
-                                       required=("item_id", "task", "label_path", "mask", "status"))
+                                       required=("item_id", "task", "label_path", "mask", "status"), skip_bad=True)
     except RunError as exc:
         raise ScoreInputError(f"no records found: {exc}" if "record shard" not in str(exc) else str(exc)) from exc
 

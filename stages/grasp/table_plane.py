@@ -1,9 +1,14 @@
 """The world frame of the top-down picks: configured extrinsics, else the table plane, else the camera.
 
 - `extrinsics`: world_from_camera as configured.
-- `table_plane`: a plane fitted with open3d's RANSAC (`segment_plane`) to the back-projected depth.
-  World z is the plane normal pointing towards the camera, the origin is the plane point nearest the
-  camera, world x is the camera's x axis projected onto the plane.
+- `table_plane`: a plane fitted by RANSAC to the back-projected depth, then refitted by least squares to
+  its inliers. World z is the plane normal pointing towards the camera, the origin is the plane point
+  nearest the camera, world x is the camera's x axis projected onto the plane.
+
+The RANSAC is our own, seeded and free of thread-count effects: open3d's `segment_plane` runs its
+hypotheses on OpenMP threads, so the same depth gave planes differing by ~1e-4 between processes with
+other thread counts (and so records that differ between two runs of one manifest). Every sum here is an
+elementwise numpy expression or an einsum (no BLAS), so a run's frames are the same on every rerun.
 - `camera`: no plane could be fitted; the camera is taken to look straight down (world = camera rotated
   180 deg about x, so that the camera's viewing direction is world -z).
 """
@@ -54,23 +59,63 @@ def frame_from_plane(normal: np.ndarray, offset: float) -> np.ndarray:
     return out
 
 
+def _plane_distances(pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """|n . p + d| for every (plane, point): (H, N). einsum, not a BLAS matmul, so that the result does
+    not depend on how many threads a BLAS uses."""
+    return np.abs(np.einsum("hk,nk->hn", normals, pts) + offsets[:, None])
+
+
+def ransac_plane(
+    pts: np.ndarray, threshold: float, iterations: int, seed: int, chunk: int = 128
+) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """(unit normal, offset, inlier mask) of the plane n . p + d = 0 with the most points within
+    `threshold` among `iterations` seeded 3-point hypotheses, refitted to its inliers by least squares;
+    None when every hypothesis is degenerate. Deterministic for given points and seed."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(pts), size=(iterations, 3))
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    normals = np.cross(b - a, c - a)
+    length = np.sqrt(np.einsum("hk,hk->h", normals, normals))
+    ok = length > 1e-12
+    if not ok.any():
+        return None
+    normals, a = normals[ok] / length[ok, None], a[ok]
+    offsets = -np.einsum("hk,hk->h", normals, a)
+    counts = np.concatenate([
+        (_plane_distances(pts, normals[i : i + chunk], offsets[i : i + chunk]) <= threshold).sum(axis=1)
+        for i in range(0, len(normals), chunk)  # bounded memory for many iterations
+    ])
+    best = int(np.argmax(counts))  # the first of equals
+    inliers = _plane_distances(pts, normals[best : best + 1], offsets[best : best + 1])[0] <= threshold
+    centre = pts[inliers].mean(axis=0)
+    centred = pts[inliers] - centre
+    _, vecs = np.linalg.eigh(np.einsum("nk,nl->kl", centred, centred))
+    normal = vecs[:, 0]  # the direction of least spread
+    offset = -float(np.einsum("k,k->", normal, centre))
+    refit = _plane_distances(pts, normal[None, :], np.array([offset]))[0] <= threshold
+    if refit.sum() >= inliers.sum():
+        inliers = refit
+    else:  # the least-squares plane lost points (a second surface pulled it): keep the RANSAC plane
+        normal, offset = normals[best], float(offsets[best])
+    return normal, offset, inliers
+
+
 def fit_table_plane(
     depth: np.ndarray, intrinsics: tuple[float, ...], threshold: float, iterations: int, seed: int
 ) -> np.ndarray | None:
     """world_from_camera from the dominant plane in the depth (whole image, so that every task of an
     image gets the same frame), or None when there are too few points or inliers."""
-    import open3d as o3d
-
     stride = max(1, int(np.ceil(np.sqrt(depth.size / MAX_POINTS))))
     pts = backproject(depth, intrinsics, stride)
     if len(pts) < 500:
         return None
-    o3d.utility.random.seed(int(seed))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    model, inliers = cloud.segment_plane(threshold, 3, iterations)
-    if len(inliers) < max(300, 0.15 * len(pts)):
+    found = ransac_plane(pts, threshold, iterations, seed)
+    if found is None:
         return None
-    return frame_from_plane(np.asarray(model[:3]), float(model[3]))
+    normal, offset, inliers = found
+    if int(inliers.sum()) < max(300, 0.15 * len(pts)):
+        return None
+    return frame_from_plane(normal, offset)
 
 
 def part_on_plane(

@@ -165,3 +165,22 @@ def test_the_configured_limit_reaches_the_workers(corpus, tmp_path):
     assert res.returncode == 1, res.stderr[-2000:]
     [rec] = [r for r in read_records(out).to_pylist()][:1]
     assert rec["status"] == "bad_input" and "640x480" in rec["error"] and "300000" in rec["error"]
+
+
+def test_a_label_mat_over_the_limit_is_refused_from_its_header(tmp_path, monkeypatch):
+    from scipy.io import savemat
+
+    path = tmp_path / "label.mat"
+    savemat(path, {"gt_label": np.zeros((300, 400), np.uint8)}, do_compression=True)
+    import scipy.io
+
+    def no_load(*args, **kwargs):
+        raise AssertionError("the label was decoded")
+
+    monkeypatch.setattr(scipy.io, "loadmat", no_load)
+    try:
+        datafiles.set_max_image_pixels(100_000)
+        with pytest.raises(InputError, match=r"label\.mat: gt_label is \(300, 400\), over the limit of 100000"):
+            load_label(str(path))
+    finally:
+        datafiles.set_max_image_pixels(datafiles.DEFAULT_MAX_IMAGE_PIXELS)

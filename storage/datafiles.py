@@ -19,6 +19,7 @@ The cache is bounded in entries and in bytes. Callers get a copy, so they may ch
 from __future__ import annotations
 
 import os
+import struct
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable
@@ -98,7 +99,7 @@ def image_header(p: Path, what: str, limit: int | None = None) -> tuple[int, int
                 (w, h), mode = img.size, img.mode
     except Image.DecompressionBombError as exc:  # Pillow's own bound (over ~179 MP) is also ours
         raise InputError(f"{what} file {p} is too large to decode (limit {limit} pixels): {exc}") from None
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError, struct.error) as exc:
         raise InputError(f"{what} file is not a readable image: {p}") from exc
     if w * h > limit:
         raise InputError(

@@ -16,6 +16,7 @@ from stages.ground.base import GROUNDERS, Grounder
 from stages.ground.stage import GroundStage
 from stages.segment.base import SEGMENTERS
 from stages.segment.stage import SegmentStage
+from storage.datafiles import set_max_image_pixels
 from storage.errors import SpecError
 from storage.run_folder import RunFolder
 
@@ -61,7 +62,9 @@ def build_grounder(config: RunConfig, out: Path) -> Grounder | None:
 
 def build_stage(name: str, config: RunConfig, out: Path, grounder: Grounder | None = None) -> Stage:
     """One stage with its backend constructed (models load later, in setup()). `grounder` is shared by
-    the ground and segment stages; without one, each builds its own."""
+    the ground and segment stages; without one, each builds its own. Stage workers build their stages
+    here, so this is where their file loaders get the run's pixel limit."""
+    set_max_image_pixels(config.run.max_image_pixels)
     if name in ("ground", "segment") and grounder is None:
         grounder = build_grounder(config, out)
     if name == "detect":

@@ -37,7 +37,7 @@ def _assert_same(a: dict, b: dict, what: str) -> None:
     assert a.keys() == b.keys(), what
     for key in a:
         for col, value in a[key].items():
-            assert value == b[key][col], f"{what}: {key} column {col}: {value!r} != {b[key][col]!r}"
+            assert value == b[key][col], f"{what}: {key} column {col}: {value!r:.300} != {b[key][col]!r:.300}"
 
 
 def _kill_after_first_shard(manifest, out, args, timeout=180.0) -> None:

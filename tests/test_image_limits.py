@@ -184,3 +184,16 @@ def test_a_label_mat_over_the_limit_is_refused_from_its_header(tmp_path, monkeyp
             load_label(str(path))
     finally:
         datafiles.set_max_image_pixels(datafiles.DEFAULT_MAX_IMAGE_PIXELS)
+
+
+def test_every_stage_worker_gets_the_runs_limit_when_it_builds_its_stage(tmp_path):
+    from pipeline.build import build_stage
+
+    config = load_config(None, {"grasp": {"backend": "antipodal"}, "run": {"max_image_pixels": 123_456}})
+    try:
+        for name in ("segment", "grasp"):
+            datafiles.set_max_image_pixels(datafiles.DEFAULT_MAX_IMAGE_PIXELS)
+            build_stage(name, config, tmp_path)  # what a segment or grasp actor runs in its own process
+            assert datafiles.max_image_pixels() == 123_456
+    finally:
+        datafiles.set_max_image_pixels(datafiles.DEFAULT_MAX_IMAGE_PIXELS)

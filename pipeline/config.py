@@ -23,6 +23,7 @@ class RunSection:
     ray_address: str = ""  # "" = RAY_ADDRESS or a local instance
     fuse_cpu_stages: bool = True  # consecutive CPU-only stages share one actor pool
     progress: bool = True
+    max_image_pixels: int = 40_000_000  # an image (rgb, depth, label) over this many pixels is bad_input
 
 
 @dataclass
@@ -74,6 +75,7 @@ _RANGES: dict[tuple[str, str], tuple[int, int]] = {
     ("run", "workers"): (1, 4096),
     ("run", "batch_size"): (1, 1_000_000),
     ("run", "limit"): (0, 2**62),  # 0 = all items
+    ("run", "max_image_pixels"): (1, 10**10),
     ("grounding", "max_reprompts"): (0, 100),
 }
 

@@ -188,7 +188,7 @@ def build_report(
     if sort not in SORTS:
         raise ValueError(f"unknown sort '{sort}'; choose one of: {', '.join(SORTS)}")
     out_dir, report_dir = Path(out_dir), Path(report_dir)
-    table = read_records(out_dir)
+    table = read_records(out_dir, skip_bad=True)
     run_json = load_run_json(out_dir)
     scores = quality_scores(table)
     worst = sort == "quality" and scores is not None

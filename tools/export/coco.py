@@ -322,7 +322,8 @@ def export_coco(
 
     `options`: absolute_paths, categories_file, splits, statuses (see `coco_dataset`).
     """
-    data = coco_dataset(read_records(Path(out_dir), COLUMNS), categories, progress, image_root, **options)
+    records = read_records(Path(out_dir), COLUMNS, skip_bad=True)
+    data = coco_dataset(records, categories, progress, image_root, **options)
     atomic_write_text(Path(out_path), json.dumps(data))
     return data
 

@@ -8,6 +8,7 @@ import pyarrow as pa
 
 from schemas.record import records_table
 from stages.base import Stage
+from storage.errors import SpecError
 
 
 class StageActor:
@@ -18,11 +19,21 @@ class StageActor:
     """
 
     def __init__(self, builds: Sequence[Callable[[], Stage]]):
-        self.stages = [build() for build in builds]
-        for stage in self.stages:
-            stage.setup()
+        # A backend that cannot be built or loaded (a missing checkpoint) is a usage error: kept and raised
+        # from the first batch, so that it reaches the driver as the SpecError it is. Raised here, in the
+        # actor's creation, Ray would report only the actor's death, with the cause as text.
+        self.load_error: SpecError | None = None
+        self.stages: list[Stage] = []
+        try:
+            self.stages = [build() for build in builds]
+            for stage in self.stages:
+                stage.setup()
+        except SpecError as exc:
+            self.load_error = exc
 
     def __call__(self, batch: pa.Table) -> pa.Table:
+        if self.load_error is not None:
+            raise self.load_error
         rows = batch.to_pylist()
         for stage in self.stages:
             rows = stage(rows)

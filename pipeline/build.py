@@ -1,4 +1,8 @@
-"""Building the stages of a run from its config (plain Python: used inside each Ray actor)."""
+"""Building the stages of a run from its config (plain Python: used inside each Ray actor).
+
+Which stages there are, in what order, and how each is built is declared once in pipeline/chain.py;
+this module turns a config and an OUT folder into the run's context and the built stages.
+"""
 
 from __future__ import annotations
 
@@ -6,45 +10,52 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import RunConfig, grasp_enabled
-from stages.base import Stage
-from stages.detect.base import DETECTORS
-from stages.detect.stage import DetectStage
-from stages.grasp.base import GRASP_PLANNERS
-from stages.grasp.stage import GraspStage
+from pipeline.chain import BY_NAME, check_chain, enabled_stages
+from pipeline.config import RunConfig
+from schemas.record import BACKENDS_STRUCT
+from stages.base import Resources, Stage
+from stages.context import RunContext
+from stages.detect.base import DETECTORS, Detector
 from stages.ground.base import GROUNDERS, Grounder
-from stages.ground.stage import GroundStage
-from stages.segment.base import SEGMENTERS
-from stages.segment.stage import SegmentStage
+from stages.ground.cached import cached
 from storage.errors import SpecError
 from storage.run_folder import RunFolder
 
-_SECTION_OF = {"detect": "detector", "ground": "grounding", "segment": "segmenter", "grasp": "grasp"}
+
+def make_detector(spec: str, **options: Any) -> Detector:
+    """The run context's detector factory (a module function, so a context pickles by reference)."""
+    return DETECTORS.create(spec, **options)
+
+
+def run_context(config: RunConfig, out: Path) -> RunContext:
+    """What the run hands every backend factory besides its options."""
+    return RunContext(
+        detector=config.detector.backend,
+        detector_options=dict(config.detector.options),
+        prompt_store=RunFolder(out).prompt_store,
+        run_folder=Path(out),
+        make_detector=make_detector,
+    )
 
 
 def section_of(config: RunConfig, stage: str) -> Any:
     """The config section of a stage ("segment" -> [segmenter])."""
-    return getattr(config, _SECTION_OF[stage])
+    return getattr(config, BY_NAME[stage].section)
 
 
 def stage_names(config: RunConfig) -> list[str]:
-    names = ["detect", "ground", "segment"]
-    return [*names, "grasp"] if grasp_enabled(config) else names
+    return [d.name for d in enabled_stages(config)]
 
 
 def backend_specs(config: RunConfig) -> dict[str, str]:
-    return {
-        "detector": config.detector.backend,
-        "segmenter": config.segmenter.backend,
-        "grounding": "none (vlm_only)" if config.grounding.mode == "vlm_only" else config.grounding.backend,
-        "grasp": config.grasp.backend if grasp_enabled(config) else "none",
-    }
+    """The `backends` column: each section's spec, in the record schema's order."""
+    by_section = {d.section: d for d in BY_NAME.values()}
+    return {name: by_section[name].backend(config) for name in BACKENDS_STRUCT.names}
 
 
-def grounder_options(config: RunConfig, out: Path) -> dict[str, Any]:
+def grounder_options(config: RunConfig) -> dict[str, Any]:
     """The grounding backend's options (`batch_size` is the ground stage's, not the backend's)."""
-    options = {k: v for k, v in config.grounding.options.items() if k != "batch_size"}
-    return {**options, "default_store": str(RunFolder(out).prompt_store)}
+    return {k: v for k, v in config.grounding.options.items() if k != "batch_size"}
 
 
 def uses_grounder(config: RunConfig) -> bool:
@@ -52,60 +63,48 @@ def uses_grounder(config: RunConfig) -> bool:
 
 
 def build_grounder(config: RunConfig, out: Path) -> Grounder | None:
-    """The grounder itself (None for vlm_only, which asks no one); under Ray the pipeline passes a proxy
-    to the run's grounder actor instead."""
+    """The grounder behind the run's cache (None for vlm_only, which asks no one); under Ray the pipeline
+    passes the stages a client of the run's grounder actor instead."""
     if not uses_grounder(config):
         return None
-    return GROUNDERS.create(config.grounding.backend, **grounder_options(config, out))
+    return cached(GROUNDERS.create(config.grounding.backend, context=run_context(config, out),
+                                   **grounder_options(config)))
 
 
 def build_stage(name: str, config: RunConfig, out: Path, grounder: Grounder | None = None) -> Stage:
     """One stage with its backend constructed (models load later, in setup()). `grounder` is shared by
-    the ground and segment stages; without one, each builds its own."""
-    if name in ("ground", "segment") and grounder is None:
+    the stages that ground; without one, each builds its own."""
+    decl = BY_NAME.get(name)
+    if decl is None:
+        raise SpecError(f"unknown stage {name!r}; known: {', '.join(BY_NAME)}")
+    if decl.grounds and grounder is None:
         grounder = build_grounder(config, out)
-    if name == "detect":
-        detector = DETECTORS.create(config.detector.backend, **config.detector.options)
-        return DetectStage(detector, backend_specs(config), config.detector.vocabulary)
-    if name == "ground":
-        return GroundStage(grounder, config.grounding.mode)
-    if name == "segment":
-        # A segmenter that finds part boxes with the run's detector (sam) inherits its spec and options.
-        options = {
-            **config.segmenter.options,
-            "run_detector": config.detector.backend,
-            "run_detector_options": dict(config.detector.options),
-        }
-        segmenter = SEGMENTERS.create(config.segmenter.backend, **options)
-        return SegmentStage(
-            segmenter,
-            grounder,
-            config.grounding.mode,
-            config.grounding.max_reprompts,
-        )
-    if name == "grasp":
-        planner = GRASP_PLANNERS.create(config.grasp.backend, **config.grasp.options)
-        return GraspStage(planner, config.grasp.tasks)
-    raise SpecError(f"unknown stage {name!r}")
+    return decl.build(config, run_context(config, out), grounder, backend_specs(config))
 
 
-def validate_backends(config: RunConfig, out: Path) -> dict[str, Any]:
-    """Construct every stage once in the driver so a bad spec or option fails before Ray starts.
+def validate_backends(config: RunConfig, out: Path) -> dict[str, Resources]:
+    """Plan the run in the driver, before Ray starts: check the chain's column contracts, and construct
+    every stage once so that a bad spec or option fails here.
 
     Returns each stage's declared resources (construction is cheap: no model loads), with the batch size
     of its config section (`batch_size = N` in [detector], [segmenter], [grounding] or [grasp]) if set.
     """
+    decls = enabled_stages(config)
+    check_chain(decls)
     out_res = {}
     grounder = build_grounder(config, out)
-    for name in stage_names(config):
-        res = build_stage(name, config, out, grounder).resources
-        size = section_of(config, name).options.get("batch_size")
-        if size is not None:
-            if not isinstance(size, int) or isinstance(size, bool) or size < 1:
-                raise SpecError(f"[{_SECTION_OF[name]}] batch_size: expected a positive integer, got {size!r}")
-            res = replace(res, batch_size=size)
-        out_res[name] = res
-    close = getattr(grounder, "close", None)
-    if callable(close):
-        close()
+    try:
+        for decl in decls:
+            stage = build_stage(decl.name, config, out, grounder)
+            res = stage.resources
+            stage.close()
+            size = section_of(config, decl.name).options.get("batch_size")
+            if size is not None:
+                if not isinstance(size, int) or isinstance(size, bool) or size < 1:
+                    raise SpecError(f"[{decl.section}] batch_size: expected a positive integer, got {size!r}")
+                res = replace(res, batch_size=size)
+            out_res[decl.name] = res
+    finally:
+        if grounder is not None:
+            grounder.close()
     return out_res

@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from stages.grasp.base import DEFAULT_GRASP_TASKS
+from stages.ground.base import MODES
 from stages.registry import split_spec
 from storage.errors import ConfigError
 
@@ -41,7 +43,7 @@ class SegmenterSection:
 @dataclass
 class GroundingSection:
     backend: str = "table:builtin"
-    mode: str = "full"  # full | no_reprompt | vlm_only (the paper's Table III ablations)
+    mode: str = "full"  # one of stages.ground.base.MODES (the paper's Table III ablations)
     max_reprompts: int = 2
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -49,7 +51,7 @@ class GroundingSection:
 @dataclass
 class GraspSection:
     backend: str = "antipodal"  # or "none"
-    tasks: list[str] = field(default_factory=lambda: ["grasp", "wrap-grasp", "hold", "pick_up", "lift", "carry"])
+    tasks: list[str] = field(default_factory=lambda: list(DEFAULT_GRASP_TASKS))
     options: dict[str, Any] = field(default_factory=dict)
 
 
@@ -73,7 +75,7 @@ _CHECKS = {
     ("run", "batch_size"): lambda v: v >= 1,
     ("run", "limit"): lambda v: v >= 0,
     ("grounding", "max_reprompts"): lambda v: v >= 0,
-    ("grounding", "mode"): lambda v: v in ("full", "no_reprompt", "vlm_only"),
+    ("grounding", "mode"): lambda v: v in MODES,
 }
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import fcntl
-import re
 import time
 import uuid
 from collections.abc import Iterator
@@ -17,7 +16,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from manifests.io import read_manifest
-from pipeline.build import backend_specs, grounder_options, uses_grounder, validate_backends
+from pipeline.build import backend_specs, grounder_options, run_context, uses_grounder, validate_backends
 from pipeline.config import RunConfig, redacted, with_absolute_paths
 from pipeline.records import finalize
 from pipeline.summary import git_revision, package_versions, record_stats
@@ -25,11 +24,12 @@ from stages.base import Resources
 from storage.errors import RunError, SpecError
 from storage.run_folder import LOCK_FILE, RunFolder, load_run_json, write_run_json, write_shard, written_keys
 
-_SPEC_ERROR_LINE = re.compile(r"storage\.errors\.SpecError: ([^\n]+)")
-
 
 def usage_error_in(exc: BaseException) -> BaseException | None:
-    """The SpecError (a backend that cannot be built or loaded) behind an exception Ray wraps, if any."""
+    """The SpecError (a backend that cannot be built or loaded) behind an exception Ray wraps, if any.
+
+    A stage actor whose backend fails to load keeps the SpecError and raises it on its first batch
+    (pipeline/actors.py), so it reaches here as an exception (Ray's task error carries it as `cause`)."""
     seen: set[int] = set()
     todo = [exc]
     while todo:
@@ -39,10 +39,6 @@ def usage_error_in(exc: BaseException) -> BaseException | None:
         seen.add(id(e))
         if isinstance(e, SpecError):
             return e
-        # An actor that died in __init__ (a model that cannot load) carries its cause only as text.
-        found = _SPEC_ERROR_LINE.findall(str(getattr(e, "error_msg", "") or ""))
-        if found:
-            return SpecError(found[-1].strip())
         todo.extend(x for x in (getattr(e, "cause", None), e.__cause__, e.__context__) if isinstance(x, BaseException))
     return None
 
@@ -144,7 +140,8 @@ def _label(
     usage: dict[str, Any] = {}
     try:
         if uses_grounder(config) and len(todo):
-            actor = start_grounder_actor(uuid.uuid4().hex[:12], config.grounding.backend, grounder_options(config, out))
+            actor = start_grounder_actor(uuid.uuid4().hex[:12], config.grounding.backend, grounder_options(config),
+                                         run_context(config, out))
         with tqdm(total=n_records, desc="labelling", unit="rec", disable=not show, dynamic_ncols=True) as bar:
             if len(todo):
                 grounder = RemoteGrounder(actor) if actor is not None else None

@@ -1,7 +1,10 @@
 """The stage protocol: construct (cheap), setup() (load models, once per worker), __call__(batch).
 
 A batch is a list of record dicts (schemas.record.RECORD_SCHEMA columns). A stage only touches rows
-that are still `pending`; a row that fails gets its status and error and the batch goes on.
+that are still `pending`; a row that fails gets its status and error and the batch goes on. Each stage
+declares the columns it reads and writes (`reads`, `writes`; every stage also writes EVERY_STAGE_WRITES):
+the pipeline checks once, when a run is planned, that each read column is the manifest's or an earlier
+stage's.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from storage.errors import ItemError
 
 Row = dict[str, Any]
 Batch = list[Row]
+
+EVERY_STAGE_WRITES = ("status", "error", "stage_ms", "backend_info")  # Stage.__call__ and fail()
 
 
 @dataclass(frozen=True)
@@ -49,9 +54,14 @@ class Stage:
 
     name: str = "stage"
     resources: Resources = Resources()
+    reads: tuple[str, ...] = ()  # record columns this stage needs filled
+    writes: tuple[str, ...] = ()  # record columns it may set (besides EVERY_STAGE_WRITES)
 
     def setup(self) -> None:
         """Load models and open files; called once per worker before the first batch."""
+
+    def close(self) -> None:
+        """Release what setup() or construction opened (clients, files); the stage is not used after."""
 
     def process(self, rows: Batch) -> Batch | None:
         raise NotImplementedError

@@ -38,17 +38,14 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def check_options(section: str, backend: str, options: dict[str, Any], defaults: dict[str, Any],
-                  ignore: tuple[str, ...] = ()) -> dict[str, Any]:
+def check_options(section: str, backend: str, options: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
     """Merge `options` over `defaults`; an unknown key or a value of the wrong type is a SpecError.
 
     The type of each default decides what is accepted (a float default takes ints too; None takes
-    anything). `ignore` lists keys the pipeline may pass to every backend (e.g. run_detector).
+    anything). Options are the user's only: what the run passes travels in a RunContext.
     """
     out = dict(defaults)
     for key, value in options.items():
-        if key in ignore:
-            continue
         if key not in defaults:
             raise SpecError(f"[{section}] unknown key {key!r} for the {backend} backend; "
                             f"known: {', '.join(sorted(defaults))}")
@@ -261,12 +258,10 @@ class HFBackend:
     backend = ""
     default_checkpoint: str | None = None
     OPTIONS: dict[str, Any] = {}
-    IGNORED: tuple[str, ...] = ("run_detector", "run_detector_options")  # what the pipeline passes to all
 
     def __init__(self, arg: str, **options: Any):
         section = self.kind
-        self.opts = check_options(section, self.backend, options, {**COMMON_OPTIONS, **self.OPTIONS},
-                                  ignore=self.IGNORED)
+        self.opts = check_options(section, self.backend, options, {**COMMON_OPTIONS, **self.OPTIONS})
         check_common(section, self.opts)
         self.check()
         self.ckpt = resolve_checkpoint(section, self.backend, arg, self.default_checkpoint)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
@@ -45,9 +46,12 @@ class Registry(Generic[T]):
     def names(self) -> list[str]:
         return sorted(set(self._factories) | set(self._lazy))
 
-    def create(self, spec: str, **options: Any) -> T:
+    def create(self, spec: str, context: Any = None, **options: Any) -> T:
         """Build the backend a spec names. A dotted name (`mypkg.my_backend:arg`) is a plugin: its module is
-        imported and its `make(arg, **options)` is the factory, so third-party backends need no registration."""
+        imported and its `make(arg, **options)` is the factory, so third-party backends need no registration.
+
+        `options` are the user's (a config section's keys). `context` (a stages.context.RunContext) is the
+        run's; it reaches only a factory that declares a `context` parameter."""
         name, arg = split_spec(spec)
         if name not in self._factories and name in self._lazy:
             importlib.import_module(self._lazy[name])
@@ -61,4 +65,17 @@ class Registry(Generic[T]):
             self._factories[name] = module.make
         if name not in self._factories:
             raise SpecError(f"unknown {self.kind} backend {name!r} in spec {spec!r}; known: {', '.join(self.names())}")
-        return self._factories[name](arg, **options)
+        factory = self._factories[name]
+        if context is not None and takes_context(factory):
+            return factory(arg, context=context, **options)
+        return factory(arg, **options)
+
+
+def takes_context(factory: Callable[..., Any]) -> bool:
+    """Whether a factory declares a parameter named `context` (a `**options` catch-all does not count)."""
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return False
+    p = params.get("context")
+    return p is not None and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)

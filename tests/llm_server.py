@@ -247,8 +247,6 @@ def make(arg: str, **options: Any) -> NameSegmenter:
     pairs it finds; `/grasp` is the bare affordance word of the vlm_only ablation)."""
     from storage.errors import SpecError
 
-    options.pop("run_detector", None)
-    options.pop("run_detector_options", None)
     if options:
         raise SpecError(f"[segmenter] unknown key {sorted(options)[0]!r} for the names test segmenter")
     known = set()

@@ -13,6 +13,7 @@ from llm_server import LLMServer, PaperBrain, Reply, chat
 
 from cache.store import PromptStore
 from schemas.status import Status
+from stages.context import RunContext
 from stages.ground import prompts
 from stages.ground.base import GROUNDERS, GroundingError
 from storage.errors import SpecError
@@ -169,7 +170,7 @@ def test_env_defaults_and_the_secret_never_lands_on_disk(server, tmp_path, monke
     monkeypatch.setenv("OPENAI_API_KEY", SECRET)
     monkeypatch.setenv("OPENAI_BASE_URL", server.base_url)
     out = tmp_path / "OUT"
-    g = GROUNDERS.create("openai:test-model", default_store=str(out / "prompt-store"))
+    g = GROUNDERS.create("openai:test-model", context=RunContext(prompt_store=out / "prompt-store"))
     g.choose_objects("cut", ["knife", "scissors"])
     g.choose_part("cut", "scissors")
     server.push(Reply(status=401, body={"error": f"bad key {SECRET}"}))

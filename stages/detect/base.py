@@ -108,4 +108,4 @@ DETECTORS: Registry[Detector] = Registry("detector")
 DETECTORS.register_lazy("gt", "stages.detect.gt")
 DETECTORS.register_lazy("owlv2", "stages.detect.owlv2")
 DETECTORS.register_lazy("grounding-dino", "stages.detect.grounding_dino")
-DETECTORS.register_lazy("vlpart", "stages.segment.vlpart")  # one VLPart model detects objects and parts
+DETECTORS.register_lazy("vlpart", "stages.detect.vlpart")

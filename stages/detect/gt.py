@@ -41,7 +41,6 @@ class GroundTruthDetector:
 
 @DETECTORS.register("gt")
 def make(arg: str, **options: Any) -> GroundTruthDetector:
-    options.pop("run_detector", None)
     for key in ("threshold", "nms_iou", "batch_size", "device"):
         options.pop(key, None)  # shared [detector] keys that mean nothing for ground truth
     if options:

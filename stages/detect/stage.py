@@ -22,6 +22,11 @@ def check_inputs(item: Row, shape: tuple[int, int]) -> None:
 
 class DetectStage(Stage):
     name = "detect"
+    reads = ("item_id", "tasks", "rgb_path", "depth_path", "label_path", "objects")  # manifest rows
+    # New records: the manifest's columns copied in (new_record), their defaults, image size, detections.
+    writes = ("item_id", "task", "source", "split", "rgb_path", "depth_path", "label_path", "intrinsics",
+              "objects", "image_width", "image_height", "detections", "backends", "parts_tried", "part_reasons",
+              "part_round", "grasps", "prompt_keys")
 
     def __init__(self, detector: Detector, backends: dict[str, str], vocabulary: list[str] | tuple[str, ...] = ()):
         self.detector = detector

@@ -10,6 +10,9 @@ import numpy as np
 from stages.base import Resources, Row
 from stages.registry import Registry
 
+# The tasks that call for a grasp unless [grasp] tasks says otherwise ("*" = every task).
+DEFAULT_GRASP_TASKS = ("grasp", "wrap-grasp", "hold", "pick_up", "lift", "carry")
+
 
 @dataclass
 class GraspRequest:

@@ -5,14 +5,14 @@ from __future__ import annotations
 from schemas.rle import decode_mask
 from schemas.status import Status
 from stages.base import Batch, Stage
-from stages.grasp.base import GraspPlanner, GraspRequest
+from stages.grasp.base import DEFAULT_GRASP_TASKS, GraspPlanner, GraspRequest
 from storage.datafiles import load_depth
-
-DEFAULT_GRASP_TASKS = ("grasp", "wrap-grasp", "hold", "pick_up", "lift", "carry")
 
 
 class GraspStage(Stage):
     name = "grasp"
+    reads = ("task", "mask", "depth_path", "intrinsics")
+    writes = ("grasps", "grasp_frame", "world_from_camera")
 
     def __init__(self, planner: GraspPlanner, tasks: list[str] | tuple[str, ...] = DEFAULT_GRASP_TASKS):
         self.planner = planner

@@ -1,5 +1,7 @@
-"""The grounder protocol. Every question depends on names only (task, objects, parts tried), never on
-pixels, so answers are cacheable per vocabulary."""
+"""The grounder protocol and what the ground and segment stages share: the modes, the error record.
+
+Every question depends on names only (task, objects, parts tried), never on pixels, so answers are
+cacheable per vocabulary (stages/ground/cached.py is the one cache)."""
 
 from __future__ import annotations
 
@@ -9,6 +11,10 @@ from typing import Any, Protocol
 from schemas.status import Status
 from stages.registry import Registry
 from storage.errors import ItemError
+
+# The paper's Table III ablations: the full loop, no re-prompting, and no LLM at all (the top detection
+# and the affordance word itself).
+MODES = ("full", "no_reprompt", "vlm_only")
 
 
 @dataclass
@@ -47,7 +53,31 @@ class Grounder(Protocol):
         """Other names for the part, excluding `tried`."""
         ...
 
+    def prefetch(self, calls: list[tuple[str, tuple]]) -> None:
+        """Ask many (method, args) questions at once, answers kept for the later calls; a grounder that
+        answers at once (a table) does nothing. Failures surface on the later call."""
+        ...
+
     def info(self) -> dict[str, Any]: ...
+
+    def close(self) -> None:
+        """Release clients and files (called once, when the run or a test is done with it)."""
+        ...
+
+
+def check_mode(mode: str, grounder: Grounder | None) -> None:
+    """A stage that grounds: a known mode, and a grounder unless the mode asks no one."""
+    if mode not in MODES:
+        raise ValueError(f"[grounding] mode must be one of {MODES}, got {mode!r}")
+    if grounder is None and mode != "vlm_only":
+        raise ValueError(f"grounding mode {mode!r} needs a grounder")
+
+
+def record_grounding_error(row: dict, exc: GroundingError) -> None:
+    """The record of a question the grounder could not answer (status, error, the raw answer)."""
+    row["status"] = exc.status.value
+    row["error"] = str(exc)
+    row["llm_raw"] = exc.raw
 
 
 GROUNDERS: Registry[Grounder] = Registry("grounding")

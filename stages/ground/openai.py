@@ -1,7 +1,8 @@
 """`openai:MODEL`: grounding with any OpenAI-compatible chat-completions server, behind the prompt store.
 
-A question goes: in-process memo -> prompt store -> (coalesced) chat completion -> parse -> one
-corrective follow-up if the answer cannot be read -> store. Only parsed answers are stored.
+A question goes: the run's cache (stages/ground/cached.py: memo, coalescing, prefetch) -> prompt store ->
+chat completion -> parse -> one corrective follow-up if the answer cannot be read -> store. Only parsed
+answers are stored. `make` returns this backend behind that cache.
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from cache.coalesce import Coalescer
 from cache.store import PromptStore, make_request, new_entry, request_key
 from schemas.status import Status
+from stages.context import NO_CONTEXT, RunContext
 from stages.ground import prompts
 from stages.ground.base import GROUNDERS, GroundingError, ObjectChoice, PartChoice
+from stages.ground.cached import CachedGrounder
 from stages.ground.llm_client import ChatClient, LLMError
 from stages.ground.prompts import Answer, Kind, ParseError
 from storage.errors import SpecError
@@ -38,7 +40,6 @@ DEFAULTS: dict[str, Any] = {
     "backoff_s": 0.5,
     "backoff_max_s": 30.0,
     "store": None,  # a directory; "none" turns the store off; unset -> the run's OUT/prompt-store
-    "default_store": None,  # set by the pipeline
 }
 _TYPES: dict[str, tuple[type, ...]] = {
     "temperature": (int, float),
@@ -55,7 +56,6 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "base_url": (str, type(None)),
     "api_key_env": (str,),
     "store": (str, Path, type(None)),
-    "default_store": (str, Path, type(None)),
 }
 
 
@@ -73,7 +73,9 @@ def check_options(options: dict[str, Any]) -> dict[str, Any]:
 
 
 class OpenAIGrounder:
-    def __init__(self, model: str, **options: Any):
+    """The backend: prompt store, then the server. It keeps no answers in memory (its cache does)."""
+
+    def __init__(self, model: str, context: RunContext = NO_CONTEXT, **options: Any):
         if not model:
             raise SpecError("grounding spec 'openai:MODEL' needs a model name, e.g. openai:gpt-4o")
         opts = check_options(options)
@@ -87,7 +89,7 @@ class OpenAIGrounder:
             self.params["max_tokens"] = int(opts["max_tokens"])
         if opts["seed"] is not None:
             self.params["seed"] = int(opts["seed"])
-        store = opts["store"] if opts["store"] is not None else opts["default_store"]
+        store = opts["store"] if opts["store"] is not None else context.prompt_store
         self.store_path: Path | None = None if store in (None, "", "none") else Path(store)
         self._init_runtime()
 
@@ -96,15 +98,11 @@ class OpenAIGrounder:
     def _init_runtime(self) -> None:
         self._client: ChatClient | None = None
         self._store: PromptStore | None = None
-        self._memo: dict[tuple, tuple[Answer, str] | GroundingError] = {}
-        self._coalescer = Coalescer()
         self._lock = threading.Lock()
-        self._counts = {"questions": 0, "memo_hits": 0, "store_hits": 0, "followups": 0,
-                        "unparsed": 0, "llm_errors": 0}
+        self._counts = {"store_hits": 0, "followups": 0, "unparsed": 0, "llm_errors": 0}
 
     def __getstate__(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items()
-                if k not in ("_client", "_store", "_memo", "_coalescer", "_lock", "_counts")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("_client", "_store", "_lock", "_counts")}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
@@ -131,10 +129,6 @@ class OpenAIGrounder:
                 backoff_max_s=float(self.opts["backoff_max_s"]),
             )
 
-    def forget(self) -> None:
-        """Drop the in-process memo (the store is kept): the next questions go to the store or the LLM."""
-        self._memo.clear()
-
     def close(self) -> None:
         if self._client is not None:
             self._client.close()
@@ -142,54 +136,41 @@ class OpenAIGrounder:
             self._store.close()
         self._client = self._store = None
 
-    # -- the Grounder protocol ------------------------------------------------------------------------
+    # -- the questions (each one reaches here once per run: the cache in front answers repeats) ----------
 
-    # The memo is keyed by the arguments as given (a hit costs one dict lookup); the names are put in
-    # canonical order only on a miss, to build the prompt and its store key.
+    def _question(self, method: str, args: tuple) -> tuple[Kind, dict[str, Any], str, Any]:
+        """(kind, question, prompt, parse) for a method's arguments; names in canonical order."""
+        if method == "choose_objects":
+            task, objects = args
+            names = prompts.canonical_names(objects)
+            return ("objects", {"task": task, "objects": names}, prompts.object_prompt(task, names),
+                    lambda text: prompts.parse_objects(text, names))
+        if method == "choose_part":
+            task, object_name = args
+            return ("part", {"task": task, "object": object_name}, prompts.part_prompt(task, object_name),
+                    lambda text: prompts.parse_parts(text, object_name, "part"))
+        task, object_name, tried = args
+        names = prompts.canonical_names(tried)
+        return ("alternatives", {"task": task, "object": object_name, "tried": names},
+                prompts.alternatives_prompt(task, object_name, names),
+                lambda text: prompts.parse_parts(text, object_name, "alternatives", exclude=names))
+
+    def canonical_key(self, method: str, args: tuple) -> str:
+        """The prompt's store key: the same question with its names in another order has the same one."""
+        kind, _, prompt, _ = self._question(method, args)
+        return request_key(self._request(kind, prompt))
 
     def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
-        def build() -> tuple[dict[str, Any], str, Any]:
-            names = prompts.canonical_names(objects)
-            return ({"task": task, "objects": names}, prompts.object_prompt(task, names),
-                    lambda text: prompts.parse_objects(text, names))
-
-        ans, key = self._ask("objects", ("objects", task, tuple(objects)), build)
+        ans, key = self._ask("choose_objects", (task, objects))
         return ObjectChoice(list(ans.names), ans.reason, [key])
 
     def choose_part(self, task: str, object_name: str) -> PartChoice:
-        def build() -> tuple[dict[str, Any], str, Any]:
-            return ({"task": task, "object": object_name}, prompts.part_prompt(task, object_name),
-                    lambda text: prompts.parse_parts(text, object_name, "part"))
-
-        ans, key = self._ask("part", ("part", task, object_name), build)
+        ans, key = self._ask("choose_part", (task, object_name))
         return PartChoice(list(ans.names), ans.reason, [key])
 
     def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:
-        def build() -> tuple[dict[str, Any], str, Any]:
-            names = prompts.canonical_names(tried)
-            return ({"task": task, "object": object_name, "tried": names},
-                    prompts.alternatives_prompt(task, object_name, names),
-                    lambda text: prompts.parse_parts(text, object_name, "alternatives", exclude=names))
-
-        ans, key = self._ask("alternatives", ("alternatives", task, object_name, tuple(tried)), build)
+        ans, key = self._ask("alternatives", (task, object_name, tried))
         return PartChoice(list(ans.names), ans.reason, [key])
-
-    def prefetch(self, calls: list[tuple[str, tuple]]) -> None:
-        """Ask many questions at once (up to max_concurrency in flight): answers go into the memo and
-        the store; failures are left for the later call to raise (or, for a server error, to retry)."""
-        from concurrent.futures import ThreadPoolExecutor
-
-        def one(call: tuple[str, tuple]) -> None:
-            method, args = call
-            if method not in ("choose_objects", "choose_part", "alternatives"):
-                raise ValueError(f"unknown grounder method {method!r}")
-            try:
-                getattr(self, method)(*args)
-            except GroundingError:
-                pass
-
-        with ThreadPoolExecutor(max_workers=int(self.opts["max_concurrency"])) as pool:
-            list(pool.map(one, calls))
 
     def info(self) -> dict[str, Any]:
         return {
@@ -208,7 +189,6 @@ class OpenAIGrounder:
         client = self._client.counters if self._client is not None else {}
         for k in ("requests", "retries", "failures", "prompt_tokens", "completion_tokens"):
             out[k] = int(client.get(k, 0))
-        out["coalesced"] = self._coalescer.coalesced
         return out
 
     # -- internals ------------------------------------------------------------------------------------
@@ -221,38 +201,13 @@ class OpenAIGrounder:
         rf = prompts.response_format(kind) if self.structured else None
         return make_request(self.model, prompts.messages_for(prompt), self.params, rf, prompts.TEMPLATE_VERSION)
 
-    def _ask(self, kind: Kind, memo_key: tuple, build: Any) -> tuple[Answer, str]:
-        hit = self._memo.get(memo_key)
-        with self._lock:
-            self._counts["questions"] += 1
-            if hit is not None:
-                self._counts["memo_hits"] += 1
-        if hit is not None:
-            if isinstance(hit, GroundingError):
-                raise hit
-            return hit
-        question, prompt, parse_fn = build()
+    def _ask(self, method: str, args: tuple) -> tuple[Answer, str]:
+        kind, question, prompt, parse_fn = self._question(method, args)
         if self._client is None:
             self.setup()
         request = self._request(kind, prompt)
         key = request_key(request)
-        hit = self._memo.get(("key", key))  # the same prompt asked with the names in another order
-        if hit is not None:
-            self._memo[memo_key] = hit
-            self._count("memo_hits")
-            if isinstance(hit, GroundingError):
-                raise hit
-            return hit
-        try:
-            result = self._coalescer.run(key, lambda: self._resolve(kind, key, request, question, parse_fn))
-        except GroundingError as exc:
-            # An unreadable answer is deterministic enough to keep for this run (never in the store);
-            # a server failure is not kept, so a later item asks again (within the retry budget).
-            if exc.status == Status.LLM_UNPARSED:
-                self._memo[memo_key] = self._memo[("key", key)] = exc
-            raise
-        self._memo[memo_key] = self._memo[("key", key)] = result
-        return result
+        return self._resolve(kind, key, request, question, parse_fn)
 
     def _resolve(self, kind: Kind, key: str, request: dict[str, Any], question: dict[str, Any],
                  parse_fn: Any) -> tuple[Answer, str]:
@@ -305,5 +260,6 @@ class OpenAIGrounder:
 
 
 @GROUNDERS.register("openai")
-def make(arg: str, **options: Any) -> OpenAIGrounder:
-    return OpenAIGrounder(arg, **options)
+def make(arg: str, *, context: RunContext = NO_CONTEXT, **options: Any) -> CachedGrounder:
+    backend = OpenAIGrounder(arg, context, **options)
+    return CachedGrounder(backend, concurrency=int(backend.opts["max_concurrency"]))

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from schemas.status import Status
 from stages.base import Batch, Stage
-from stages.ground.base import Grounder, GroundingError
-
-MODES = ("full", "no_reprompt", "vlm_only")
+from stages.ground.base import Grounder, GroundingError, check_mode, record_grounding_error
 
 
 def best_detection(detections: list[dict], labels: list[str]) -> dict | None:
@@ -24,29 +22,14 @@ def detected_labels(row: dict) -> list[str]:
     return list(dict.fromkeys(d["label"] for d in dets))
 
 
-def prefetch(grounder: Grounder | None, calls: list[tuple[str, tuple]]) -> None:
-    """Send a batch's distinct questions together when the grounder can (an LLM grounder sends them
-    concurrently; later calls hit its memo). Failures surface on the later call, per row."""
-    fetch = getattr(grounder, "prefetch", None)
-    if callable(fetch) and calls:
-        fetch(list(dict.fromkeys((m, tuple(tuple(a) if isinstance(a, list) else a for a in args))
-                                 for m, args in calls)))
-
-
-def record_grounding_error(row: dict, exc: GroundingError) -> None:
-    row["status"] = exc.status.value
-    row["error"] = str(exc)
-    row["llm_raw"] = exc.raw
-
-
 class GroundStage(Stage):
     name = "ground"
+    reads = ("task", "detections", "prompt_keys")
+    writes = ("object_candidates", "object_label", "object_score", "object_box", "object_reason",
+              "grounding_source", "prompt_keys", "llm_raw")
 
     def __init__(self, grounder: Grounder | None, mode: str = "full"):
-        if mode not in MODES:
-            raise ValueError(f"[grounding] mode must be one of {MODES}, got {mode!r}")
-        if grounder is None and mode != "vlm_only":
-            raise ValueError(f"grounding mode {mode!r} needs a grounder")
+        check_mode(mode, grounder)
         self.grounder = grounder
         self.mode = mode
 
@@ -60,7 +43,7 @@ class GroundStage(Stage):
 
     def process(self, rows: Batch) -> None:
         if self.mode != "vlm_only":
-            prefetch(self.grounder, [("choose_objects", (r["task"], detected_labels(r))) for r in rows])
+            self.grounder.prefetch([("choose_objects", (r["task"], detected_labels(r))) for r in rows])
         for row in rows:
             try:
                 self._ground(row)

@@ -73,6 +73,12 @@ class TableGrounder:
     def setup(self) -> None:
         pass
 
+    def prefetch(self, calls: list[tuple[str, tuple]]) -> None:
+        pass  # every answer is a dict lookup
+
+    def close(self) -> None:
+        pass
+
     def _entry(self, task: str, object_name: str) -> TableEntry | None:
         return self.entries.get((object_name, task)) or self.entries.get(("*", task))
 
@@ -101,7 +107,6 @@ class TableGrounder:
 
 @GROUNDERS.register("table")
 def make(arg: str, **options: Any) -> TableGrounder:
-    options.pop("default_store", None)
     options.pop("batch_size", None)  # read by the pipeline, not the backend
     if options:
         raise SpecError(f"[grounding] unknown key {sorted(options)[0]!r} for the table grounder")

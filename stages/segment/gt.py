@@ -43,7 +43,7 @@ class GroundTruthSegmenter:
 
 @SEGMENTERS.register("gt")
 def make(arg: str, **options: Any) -> GroundTruthSegmenter:
-    for key in ("batch_size", "device", "run_detector", "run_detector_options"):
+    for key in ("batch_size", "device"):  # shared [segmenter] keys that mean nothing for ground truth
         options.pop(key, None)
     if options:
         raise SpecError(f"[segmenter] unknown key {sorted(options)[0]!r} for the gt segmenter")

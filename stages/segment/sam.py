@@ -1,9 +1,9 @@
 """`sam:<hub id or path>`: SAM prompted with the box a detector finds for "<object> <part>".
 
 For each request the part detector (`part_detector` in [segmenter], by default the run's detector
-with the run's [detector] options) looks for the phrase inside the object's box (cropped with a
-margin, so a small part gets the detector's full input resolution); its best box, clipped to the
-object, prompts SAM (one mask per box).
+with the run's [detector] options; the run context names and builds it) looks for the phrase inside
+the object's box (cropped with a margin, so a small part gets the detector's full input resolution);
+its best box, clipped to the object, prompts SAM (one mask per box).
 No box, or an empty mask, is "no mask". Image embeddings are computed once per image and kept in a
 small LRU keyed by the image path, so the re-prompt loop's later rounds only run SAM's mask decoder.
 The mask score is the part box's detection score x SAM's predicted IoU.
@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from stages.detect.base import DETECTORS, Detector, DetectRequest
+from stages.context import NO_CONTEXT, RunContext
+from stages.detect.base import Detector, DetectRequest
 from stages.hf import HFBackend, check_range, chunks, crop_window, name_text, to_pil
 from stages.registry import split_spec
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box
@@ -52,11 +53,8 @@ class SamSegmenter(HFBackend):
     kind = "segmenter"
     backend = "sam"
     default_checkpoint = DEFAULT_CHECKPOINT
-    IGNORED = ()
     OPTIONS: dict[str, Any] = {
-        "part_detector": None,  # detector spec for the part box; None = the run's detector
-        "run_detector": None,  # set by the pipeline: the run's [detector] spec
-        "run_detector_options": None,  # set by the pipeline: the run's [detector] options (used with run_detector)
+        "part_detector": None,  # detector spec for the part box; None = the run's detector (from the context)
         "part_threshold": None,  # the part detector's threshold; None = that detector's default
         "crop_margin": 0.1,  # object-box crop margin for the part detector (fraction of the box size)
         "mask_threshold": 0.0,  # on SAM's mask logits
@@ -64,12 +62,15 @@ class SamSegmenter(HFBackend):
         "embedding_cache": 16,  # images whose SAM embedding is kept between calls
     }
 
+    def __init__(self, arg: str, context: RunContext = NO_CONTEXT, **options: Any):
+        self.context = context
+        super().__init__(arg, **options)
+
     def check(self) -> None:
         o = self.opts
-        for key in ("part_detector", "run_detector"):
-            if o[key] is not None and not isinstance(o[key], str):
-                raise SpecError(f"[segmenter] {key} = {o[key]!r}: expected a detector spec string")
-        spec = o["part_detector"] or o["run_detector"]
+        if o["part_detector"] is not None and not isinstance(o["part_detector"], str):
+            raise SpecError(f"[segmenter] part_detector = {o['part_detector']!r}: expected a detector spec string")
+        spec = o["part_detector"] or self.context.detector
         if not spec:
             raise SpecError("[segmenter] sam needs a part detector: set part_detector (e.g. "
                             "\"owlv2:google/owlv2-base-patch16-ensemble\") or an open-vocabulary [detector]")
@@ -83,16 +84,14 @@ class SamSegmenter(HFBackend):
         check_range("segmenter", "crop_margin", o["crop_margin"], 0.0, 10.0)
         if o["min_pixels"] < 1 or o["embedding_cache"] < 0:
             raise SpecError("[segmenter] min_pixels must be >= 1 and embedding_cache >= 0")
-        inherited = o["run_detector_options"] if not o["part_detector"] else None
-        if inherited is not None and not isinstance(inherited, dict):
-            raise SpecError(f"[segmenter] run_detector_options = {inherited!r}: expected a table")
+        inherited = dict(self.context.detector_options) if not o["part_detector"] else None
         # The part detector runs inside the segmenter's worker: it follows the segmenter's device.
         det_opts: dict[str, Any] = {**(inherited or {}), "device": o["device"]}
         det_opts.pop("batch_size", None)
         if o["part_threshold"] is not None:
             det_opts["threshold"] = float(o["part_threshold"])
         self.part_detector_spec = spec
-        self.part_detector: Detector = DETECTORS.create(spec, **det_opts)
+        self.part_detector: Detector = self.context.build_detector(spec, **det_opts)
         self._cache: OrderedDict[Any, tuple[Any, tuple[int, int], tuple[int, int]]] = OrderedDict()
 
     def _load(self, device: str, dtype: str) -> Any:
@@ -196,5 +195,5 @@ class SamSegmenter(HFBackend):
 
 
 @SEGMENTERS.register("sam")
-def make(arg: str, **options: Any) -> SamSegmenter:
-    return SamSegmenter(arg, **options)
+def make(arg: str, *, context: RunContext = NO_CONTEXT, **options: Any) -> SamSegmenter:
+    return SamSegmenter(arg, context, **options)

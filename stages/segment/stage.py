@@ -12,8 +12,7 @@ from dataclasses import dataclass, field
 from schemas.rle import encode_mask
 from schemas.status import Status
 from stages.base import Batch, Row, Stage
-from stages.ground.base import Grounder, GroundingError, PartChoice
-from stages.ground.stage import MODES, prefetch, record_grounding_error
+from stages.ground.base import Grounder, GroundingError, PartChoice, check_mode, record_grounding_error
 from stages.segment.base import PartRequest, Segmenter, clip_to_box
 from storage.datafiles import load_rgb
 
@@ -29,12 +28,12 @@ class _PartSearch:
 
 class SegmentStage(Stage):
     name = "segment"
+    reads = ("task", "rgb_path", "object_label", "object_box", "parts_tried", "part_reasons", "prompt_keys")
+    writes = ("part", "part_reason", "parts_tried", "part_reasons", "part_round", "mask", "mask_score",
+              "prompt_keys", "llm_raw")
 
     def __init__(self, segmenter: Segmenter, grounder: Grounder | None, mode: str = "full", max_reprompts: int = 2):
-        if mode not in MODES:
-            raise ValueError(f"[grounding] mode must be one of {MODES}, got {mode!r}")
-        if grounder is None and mode != "vlm_only":
-            raise ValueError(f"grounding mode {mode!r} needs a grounder")
+        check_mode(mode, grounder)
         if max_reprompts < 0:
             raise ValueError("[grounding] max_reprompts must be >= 0")
         self.segmenter = segmenter
@@ -94,7 +93,7 @@ class SegmentStage(Stage):
         images: dict[str, object] = {}
         searches = []
         if self.mode != "vlm_only":
-            prefetch(self.grounder, [("choose_part", (r["task"], r["object_label"])) for r in rows])
+            self.grounder.prefetch([("choose_part", (r["task"], r["object_label"])) for r in rows])
         for row in rows:
             search = _PartSearch(row)
             row["parts_tried"], row["part_reasons"] = list(row["parts_tried"] or []), list(row["part_reasons"] or [])

@@ -150,7 +150,7 @@ def ray_cost_us(server: LLMServer, store: Path, rows: list[dict]) -> tuple[float
         n = 200
         t = time.perf_counter()
         for _ in range(n):
-            g._memo.clear()  # no worker memo: every call is one actor round trip
+            g.forget()  # no worker memo: every call is one actor round trip
             g.choose_part(part[1], part[2])
         trip = (time.perf_counter() - t) / n * 1e6
     finally:

@@ -1,0 +1,197 @@
+"""The one cache in front of a grounder: a memo, one coalescer, prefetch and the method whitelist.
+
+Every grounder question depends on names only, so its answer can be kept for the run. `CachedGrounder`
+wraps any grounder (an LLM backend in-process, or the Ray actor's client on a worker) and is the only
+place that keeps answers in memory: a question is answered from the memo, else by joining an identical
+question already in flight, else by the grounder behind it (which, for an LLM, asks the prompt store
+and then the server). What is kept is a parsed answer or an unreadable one (`llm_unparsed` is
+deterministic enough for one run); a server failure is not kept, so a later item asks again.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Hashable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from cache.coalesce import Coalescer
+from schemas.status import Status
+from stages.ground.base import Grounder, GroundingError, ObjectChoice, PartChoice
+
+METHODS = ("choose_objects", "choose_part", "alternatives")  # the questions a grounder answers
+Choice = ObjectChoice | PartChoice
+
+
+def question_key(method: str, args: tuple | list) -> tuple:
+    """Hashable: lists (objects, names tried) become tuples; order is kept (it can matter to a grounder)."""
+    return (method, *(tuple(a) if isinstance(a, list | tuple) else a for a in args))
+
+
+def check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"unknown grounder method {method!r}")
+
+
+def copy_choice(choice: Choice) -> Choice:
+    """A copy the caller may change without changing the memo."""
+    if isinstance(choice, ObjectChoice):
+        return ObjectChoice(list(choice.objects), choice.reason, list(choice.prompt_keys))
+    return PartChoice(list(choice.parts), choice.reason, list(choice.prompt_keys))
+
+
+def _kept(exc: GroundingError) -> bool:
+    return exc.status == Status.LLM_UNPARSED
+
+
+class CachedGrounder:
+    """The Grounder protocol over `backend`, answering each distinct question once per instance.
+
+    The memo is keyed by the arguments as given (a hit is one dict lookup). A backend may define
+    `canonical_key(method, args)` (e.g. the prompt's store key, which sorts names): two questions with
+    one canonical key share one answer and one call in flight. `concurrency` bounds prefetch threads.
+    """
+
+    def __init__(self, backend: Any, concurrency: int = 8):
+        self.backend = backend
+        self.concurrency = max(1, int(concurrency))
+        self._init_runtime()
+
+    def _init_runtime(self) -> None:
+        self._memo: dict[tuple, Choice | GroundingError] = {}
+        self._canonical: dict[Hashable, Choice | GroundingError] = {}
+        self._coalescer = Coalescer()
+        self._lock = threading.Lock()
+        self.questions = 0
+        self.memo_hits = 0
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The memo, locks and counters stay in this process: a copy elsewhere starts empty."""
+        return {"backend": self.backend, "concurrency": self.concurrency}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._init_runtime()
+
+    # -- the Grounder protocol ------------------------------------------------------------------------
+
+    @property
+    def spec(self) -> str:
+        return self.backend.spec
+
+    @property
+    def source(self) -> str:
+        return self.backend.source
+
+    @property
+    def coalesced(self) -> int:
+        """Questions that waited for an identical one in flight instead of asking again."""
+        return self._coalescer.coalesced
+
+    def setup(self) -> None:
+        self.backend.setup()
+
+    def close(self) -> None:
+        self.backend.close()
+
+    def info(self) -> dict[str, Any]:
+        return self.backend.info()
+
+    def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
+        return self.ask("choose_objects", (task, list(objects)))
+
+    def choose_part(self, task: str, object_name: str) -> PartChoice:
+        return self.ask("choose_part", (task, object_name))
+
+    def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:
+        return self.ask("alternatives", (task, object_name, list(tried)))
+
+    def ask(self, method: str, args: tuple) -> Any:
+        """One question by method name (the whitelist is checked here: the Ray actor calls this)."""
+        check_method(method)
+        with self._lock:
+            self.questions += 1
+        return copy_choice(self._answer(method, tuple(args), count=True))
+
+    def prefetch(self, calls: list[tuple[str, tuple]]) -> None:
+        """Ask a batch's distinct questions together (up to `concurrency` at once): answers go into the
+        memo; failures are left for the later call to raise (or, for a server failure, to ask again)."""
+        todo: dict[tuple, tuple[str, tuple]] = {}
+        for method, args in calls:
+            check_method(method)
+            args = tuple(list(a) if isinstance(a, list | tuple) else a for a in args)
+            key = question_key(method, args)
+            if key not in self._memo and key not in todo:
+                todo[key] = (method, args)
+        if not todo:
+            return
+
+        def one(call: tuple[str, tuple]) -> None:
+            try:
+                self._answer(*call, count=False)
+            except GroundingError:
+                pass
+
+        if len(todo) == 1:
+            one(next(iter(todo.values())))
+            return
+        with ThreadPoolExecutor(max_workers=min(self.concurrency, len(todo))) as pool:
+            list(pool.map(one, todo.values()))
+
+    def forget(self) -> None:
+        """Drop the memo (a prompt store behind the backend is kept)."""
+        self._memo.clear()
+        self._canonical.clear()
+
+    def usage(self) -> dict[str, int]:
+        """The backend's counters with the cache's own; a backend that counts nothing reports nothing."""
+        backend_usage = getattr(self.backend, "usage", None)
+        if not callable(backend_usage):
+            return {}
+        with self._lock:
+            out = {"questions": self.questions, "memo_hits": self.memo_hits}
+        out.update(backend_usage())
+        out["coalesced"] = self.coalesced
+        return out
+
+    # -- internals ------------------------------------------------------------------------------------
+
+    def _hit(self, found: Choice | GroundingError, count: bool) -> Choice:
+        if count:
+            with self._lock:
+                self.memo_hits += 1
+        if isinstance(found, GroundingError):
+            raise found
+        return found
+
+    def _answer(self, method: str, args: tuple, count: bool) -> Choice:
+        key = question_key(method, args)
+        found = self._memo.get(key)
+        if found is not None:
+            return self._hit(found, count)
+        canonical_key = getattr(self.backend, "canonical_key", None)
+        canon = canonical_key(method, args) if callable(canonical_key) else key
+        found = self._canonical.get(canon)
+        if found is not None:  # the same prompt asked with the names in another order
+            self._memo[key] = found
+            return self._hit(found, count)
+        return self._coalescer.run(canon, lambda: self._resolve(method, args, key, canon, count))
+
+    def _resolve(self, method: str, args: tuple, key: tuple, canon: Hashable, count: bool) -> Choice:
+        found = self._canonical.get(canon)  # answered while this caller waited to own the question
+        if found is not None:
+            self._memo[key] = found
+            return self._hit(found, count)
+        try:
+            choice = getattr(self.backend, method)(*args)
+        except GroundingError as exc:
+            if _kept(exc):
+                self._memo[key] = self._canonical[canon] = exc
+            raise
+        self._memo[key] = self._canonical[canon] = choice
+        return choice
+
+
+def cached(grounder: Grounder, concurrency: int = 8) -> CachedGrounder:
+    """`grounder` behind the cache (itself when it already is one)."""
+    return grounder if isinstance(grounder, CachedGrounder) else CachedGrounder(grounder, concurrency)

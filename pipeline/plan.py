@@ -52,7 +52,10 @@ def build_dataset(
     resources: dict[str, Resources],
     grounder: Grounder | None = None,
 ) -> ray.data.Dataset:
-    """`grounder` (a proxy to the run's grounder actor) is shared by every stage that grounds."""
+    """`grounder` (a client of the run's grounder actor) is shared by every stage that grounds."""
+    # A stage's own exception (a SpecError from a backend that cannot load) reaches the driver as itself,
+    # not as Ray Data's UserCodeException that has lost it.
+    ray.data.DataContext.get_current().raise_original_map_exception = True
     ds = ray.data.from_arrow(manifest_blocks(items, config.run.batch_size))
     own_batch = frozenset(n for n in stage_names(config) if "batch_size" in section_of(config, n).options)
     for group in stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages, own_batch):

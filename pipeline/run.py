@@ -29,7 +29,8 @@ def usage_error_in(exc: BaseException) -> BaseException | None:
     """The SpecError (a backend that cannot be built or loaded) behind an exception Ray wraps, if any.
 
     A stage actor whose backend fails to load keeps the SpecError and raises it on its first batch
-    (pipeline/actors.py), so it reaches here as an exception (Ray's task error carries it as `cause`)."""
+    (pipeline/actors.py), so it reaches here as an exception: Ray's task error is a subclass of the error
+    it carries (as `cause`), with Ray's traceback as its text; the SpecError itself is the cause."""
     seen: set[int] = set()
     todo = [exc]
     while todo:
@@ -37,7 +38,7 @@ def usage_error_in(exc: BaseException) -> BaseException | None:
         if e is None or id(e) in seen:
             continue
         seen.add(id(e))
-        if isinstance(e, SpecError):
+        if isinstance(e, SpecError) and not isinstance(getattr(e, "cause", None), SpecError):
             return e
         todo.extend(x for x in (getattr(e, "cause", None), e.__cause__, e.__context__) if isinstance(x, BaseException))
     return None

@@ -140,6 +140,15 @@ def new_record(item: dict[str, Any], task: str) -> dict[str, Any]:
     return rec
 
 
+_RECORD_COLUMNS = frozenset(RECORD_SCHEMA.names)
+
+
 def records_table(rows: list[dict[str, Any]]) -> pa.Table:
-    """Rows to an Arrow table with the record schema (raises on a wrong type, naming the column)."""
+    """Rows to an Arrow table with the record schema. Raises on a wrong type (pyarrow names the column) and
+    on a key that is not a record column (pyarrow would silently leave a misspelled column null)."""
+    for i, row in enumerate(rows):
+        if not row.keys() <= _RECORD_COLUMNS:
+            unknown = sorted(set(row) - _RECORD_COLUMNS)
+            raise ValueError(f"record {i} (item {row.get('item_id')!r}): unknown column {unknown[0]!r}"
+                             + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
     return pa.Table.from_pylist(rows, schema=RECORD_SCHEMA)

@@ -83,11 +83,12 @@ def test_run_json_config_never_holds_a_base_url():
 def test_a_backend_error_raised_inside_a_ray_actor_is_one_usage_error():
     from pipeline.run import usage_error_in
 
-    class ActorDied(Exception):  # the shape of ray.exceptions.ActorDiedError: the cause only as text
-        error_msg = ("The actor died because of an error raised in its creation task\nTraceback ...\n"
-                     "storage.errors.SpecError: [detector] cannot load Owlv2Processor from 'x'\n")
+    class RayTaskError(SpecError):  # the shape of Ray's task error: a subclass of its cause, Ray's text as its own
+        def __init__(self, cause):
+            super().__init__("ray::MapWorker.submit() (pid=1) Traceback ...")
+            self.cause = cause
 
-    found = usage_error_in(ActorDied())
+    found = usage_error_in(RayTaskError(SpecError("[detector] cannot load Owlv2Processor from 'x'")))
     assert isinstance(found, SpecError) and str(found) == "[detector] cannot load Owlv2Processor from 'x'"
     wrapped = RuntimeError("outer")
     wrapped.__cause__ = SpecError("[segmenter] bad")

@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from stages.context import RunContext
 from stages.detect.base import DETECTORS, DetectRequest
 from stages.hf import (
     check_options,
@@ -31,8 +32,8 @@ def test_check_options_types_and_unknown_keys():
     for key, bad in [("batch_size", 2.5), ("batch_size", True), ("crop", 1), ("template", 3), ("threshold", "1")]:
         with pytest.raises(SpecError, match=rf"\[detector\] {key} = "):
             check_options("detector", "x", {key: bad}, defaults)
-    assert "run_detector" not in check_options("detector", "x", {"run_detector": "gt"}, defaults,
-                                               ignore=("run_detector",))
+    with pytest.raises(SpecError, match="unknown key 'run_detector'"):  # options are the user's only
+        check_options("detector", "x", {"run_detector": "gt"}, defaults)
 
 
 def test_dtype_choice():
@@ -86,7 +87,8 @@ def test_half_precision_path_runs_every_backend(tiny, dtype):
         assert (dets.boxes[:, 2] <= 80).all() and (dets.boxes[:, 3] <= 48).all()
         assert det.info()["dtype"] == dtype
     req = PartRequest(img, "mug", "handle", (5, 5, 60, 40), "grasp", {})
-    for spec, opts in ((f"sam:{tiny['sam']}", {"run_detector": f"owlv2:{owl}", "mask_threshold": -1e9}),
+    context = RunContext(f"owlv2:{owl}", make_detector=DETECTORS.create)
+    for spec, opts in ((f"sam:{tiny['sam']}", {"context": context, "mask_threshold": -1e9}),
                        (f"clipseg:{tiny['clipseg']}", {})):
         seg = SEGMENTERS.create(spec, dtype=dtype, **opts)
         res = seg.segment([req])[0]

@@ -7,6 +7,7 @@ from typer.testing import CliRunner
 
 from pipeline.config import ConfigError, load_config
 from pipeline.presets import list_presets, load_preset, preset_text
+from stages.context import RunContext
 from stages.detect.base import DETECTORS
 from stages.segment.base import SEGMENTERS
 from tools.cli import app
@@ -33,8 +34,9 @@ def test_oval_prompt_preset_is_the_papers_configuration():
     # The backends construct from it (cheap: nothing is downloaded before setup()).
     det = DETECTORS.create(cfg.detector.backend, **cfg.detector.options)
     assert det.threshold == 0.5
-    seg = SEGMENTERS.create(cfg.segmenter.backend, run_detector=cfg.detector.backend,
-                            run_detector_options=cfg.detector.options)
+    context = RunContext(detector=cfg.detector.backend, detector_options=cfg.detector.options,
+                         make_detector=DETECTORS.create)
+    seg = SEGMENTERS.create(cfg.segmenter.backend, context=context)
     assert seg.part_detector.spec == det.spec and seg.part_detector.threshold == 0.5
 
 

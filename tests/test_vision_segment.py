@@ -5,11 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from stages.context import RunContext
+from stages.detect.base import DETECTORS
 from stages.segment.base import SEGMENTERS, PartMask, PartRequest
 from stages.segment.clipseg import heatmap_to_mask
 from stages.segment.sam import best_part_box
 from storage.errors import SpecError
 from tests.helpers.tiny_models import zoo
+
+
+def run_ctx(detector: str = "", **detector_options) -> RunContext:
+    """The context the pipeline passes: the run's [detector] spec and options, and a detector factory."""
+    return RunContext(detector=detector, detector_options=detector_options, make_detector=DETECTORS.create)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +53,7 @@ def test_best_part_box_shifts_from_the_crop_and_clips_to_the_object():
 
 
 def test_sam_masks_are_full_size_and_clipped_to_the_object(models):
-    seg = SEGMENTERS.create(f"sam:{models['sam']}", run_detector=f"owlv2:{models['owlv2-eager']}",
+    seg = SEGMENTERS.create(f"sam:{models['sam']}", context=run_ctx(f"owlv2:{models['owlv2-eager']}"),
                             mask_threshold=-1e9)  # every pixel of SAM's mask is on: the clip decides
     h, w = 48, 90
     img = _image(h, w)
@@ -67,7 +74,7 @@ def test_sam_box_prompt_matches_transformers_own_pipeline(models):
     import torch
     from transformers import SamModel, SamProcessor
 
-    seg = SEGMENTERS.create(f"sam:{models['sam']}", run_detector=f"owlv2:{models['owlv2-eager']}")
+    seg = SEGMENTERS.create(f"sam:{models['sam']}", context=run_ctx(f"owlv2:{models['owlv2-eager']}"))
     h, w = 60, 100
     img = _image(h, w, 3)
     box = (0.0, 0.0, float(w), float(h))  # the whole image: the clip to the object box is a no-op
@@ -91,15 +98,15 @@ def test_sam_box_prompt_matches_transformers_own_pipeline(models):
 
 def test_sam_no_part_box_or_empty_mask_is_no_mask(models):
     img = _image(40, 64)
-    blind = SEGMENTERS.create(f"sam:{models['sam']}", run_detector=f"owlv2:{models['owlv2-blind']}")
+    blind = SEGMENTERS.create(f"sam:{models['sam']}", context=run_ctx(f"owlv2:{models['owlv2-blind']}"))
     assert blind.segment([_req(img, (5, 5, 50, 35))]) == [None]
     empty = SEGMENTERS.create(f"sam:{models['sam']}", part_detector=f"owlv2:{models['owlv2-eager']}",
-                              run_detector="gt", mask_threshold=1e9)
+                              context=run_ctx("gt"), mask_threshold=1e9)
     assert empty.segment([_req(img, (5, 5, 50, 35))]) == [None]
 
 
 def test_sam_reuses_image_embeddings_across_rounds(models):
-    seg = SEGMENTERS.create(f"sam:{models['sam']}", run_detector=f"owlv2:{models['owlv2-eager']}")
+    seg = SEGMENTERS.create(f"sam:{models['sam']}", context=run_ctx(f"owlv2:{models['owlv2-eager']}"))
     seg.setup()
     calls = []
     real = seg.model.get_image_embeddings
@@ -116,15 +123,15 @@ def test_sam_part_detector_errors(models):
     with pytest.raises(SpecError, match="part detector"):
         SEGMENTERS.create(f"sam:{models['sam']}")
     with pytest.raises(SpecError, match="cannot be 'gt'"):
-        SEGMENTERS.create(f"sam:{models['sam']}", run_detector="gt")
+        SEGMENTERS.create(f"sam:{models['sam']}", context=run_ctx("gt"))
     with pytest.raises(SpecError, match="checkpoint directory not found"):
-        SEGMENTERS.create(f"sam:{models['sam']}", part_detector="owlv2:/nowhere/owlv2")
+        SEGMENTERS.create(f"sam:{models['sam']}", part_detector="owlv2:/nowhere/owlv2", context=run_ctx())
     with pytest.raises(SpecError, match="expected a detector spec"):
-        SEGMENTERS.create(f"sam:{models['sam']}", part_detector=3)
+        SEGMENTERS.create(f"sam:{models['sam']}", part_detector=3, context=run_ctx())
 
 
 def test_sam_option_errors(models):
-    base = {"run_detector": f"owlv2:{models['owlv2']}"}
+    base = {"context": run_ctx(f"owlv2:{models['owlv2']}")}
     with pytest.raises(SpecError, match=r"\[segmenter\] unknown key 'wat'"):
         SEGMENTERS.create(f"sam:{models['sam']}", wat=1, **base)
     with pytest.raises(SpecError, match="part_threshold"):
@@ -148,7 +155,7 @@ def test_heatmap_to_mask_pastes_the_crop_back():
 
 
 def test_clipseg_all_foreground_gives_exactly_the_object_box(models):
-    seg = SEGMENTERS.create(f"clipseg:{models['clipseg-all']}", run_detector="gt")
+    seg = SEGMENTERS.create(f"clipseg:{models['clipseg-all']}", context=run_ctx("gt"))
     h, w = 50, 100
     img = _image(h, w)
     boxes = [(10.2, 5.0, 60.7, 44.0), (0, 0, 100, 50), (70, 10, 99, 20)]
@@ -221,11 +228,11 @@ def test_vlpart_spec_argument_is_checked(tmp_path):
 
 
 def test_sam_part_detector_inherits_the_run_detectors_options(models):
-    run = {"run_detector": f"owlv2:{models['owlv2']}", "run_detector_options": {"threshold": 0.3, "batch_size": 8}}
+    run = {"context": run_ctx(f"owlv2:{models['owlv2']}", threshold=0.3, batch_size=8)}
     seg = SEGMENTERS.create(f"sam:{models['sam']}", **run)
     assert seg.part_detector.threshold == 0.3  # batch_size is the detect stage's own, not inherited
     assert SEGMENTERS.create(f"sam:{models['sam']}", part_threshold=0.7, **run).part_detector.threshold == 0.7
     own = SEGMENTERS.create(f"sam:{models['sam']}", part_detector=f"owlv2:{models['owlv2']}", **run)
     assert own.part_detector.threshold == 0.5  # an explicit part_detector does not inherit
-    # the other segmenters accept (and ignore) what the pipeline passes to every segmenter
+    # the other segmenters are built with the run context too (their factories do not take it)
     SEGMENTERS.create(f"clipseg:{models['clipseg']}", **run)

@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from stages.context import RunContext  # noqa: E402
 from stages.detect.base import DETECTORS, DetectRequest  # noqa: E402
 from stages.segment.base import SEGMENTERS, PartRequest  # noqa: E402
 from tests.helpers import tiny_models  # noqa: E402
@@ -172,11 +173,11 @@ def main() -> None:
             "clipseg": tiny_models.build_clipseg(tmp),
         }
         imgs = images(args.images, args.seed)
-        eager = f"owlv2:{m['owlv2-eager']}"
+        eager = RunContext(f"owlv2:{m['owlv2-eager']}", make_detector=DETECTORS.create)  # sam's part detector
         backends = [
             ("detector", "owlv2", f"owlv2:{m['owlv2']}", {"threshold": 0.0}),
             ("detector", "grounding-dino", f"grounding-dino:{m['gdino']}", {"threshold": 0.0}),
-            ("segmenter", "sam (+ owlv2 part boxes)", f"sam:{m['sam']}", {"run_detector": eager}),
+            ("segmenter", "sam (+ owlv2 part boxes)", f"sam:{m['sam']}", {"context": eager}),
             ("segmenter", "clipseg", f"clipseg:{m['clipseg']}", {}),
         ]
         dev = "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device
@@ -207,7 +208,7 @@ def main() -> None:
             cells = " ".join(f"{tp[b]:7.1f} ({tp[b] / tp[batches[0]]:4.2f}x)" for b in batches)
             print(f"{label:28s} {cells}")
         print()
-        cached, fresh = sam_reprompt(f"sam:{m['sam']}", imgs, dev, args.repeat, run_detector=eager)
+        cached, fresh = sam_reprompt(f"sam:{m['sam']}", imgs, dev, args.repeat, context=eager)
         print(f"sam re-prompt round: {cached:.2f} ms/request with cached embeddings, {fresh:.2f} ms with the cache "
               f"cleared ({fresh / cached:.2f}x)")
 

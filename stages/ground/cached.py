@@ -47,9 +47,11 @@ def _kept(exc: GroundingError) -> bool:
 class CachedGrounder:
     """The Grounder protocol over `backend`, answering each distinct question once per instance.
 
-    The memo is keyed by the arguments as given (a hit is one dict lookup). A backend may define
-    `canonical_key(method, args)` (e.g. the prompt's store key, which sorts names): two questions with
-    one canonical key share one answer and one call in flight. `concurrency` bounds prefetch threads.
+    The backend needs only `spec`, `source`, `setup()`, `info()` and the three questions (METHODS); the
+    cache gives the stages the whole Grounder protocol over it. Optional on the backend: `close()`,
+    `usage()` (its counters), and `canonical_key(method, args)` (e.g. the prompt's store key, which sorts
+    names): two questions with one canonical key share one answer and one call in flight. The memo is
+    keyed by the arguments as given (a hit is one dict lookup). `concurrency` bounds prefetch threads.
     """
 
     def __init__(self, backend: Any, concurrency: int = 8):
@@ -92,7 +94,9 @@ class CachedGrounder:
         self.backend.setup()
 
     def close(self) -> None:
-        self.backend.close()
+        close = getattr(self.backend, "close", None)  # optional on a backend (a plugin's may have none)
+        if callable(close):
+            close()
 
     def info(self) -> dict[str, Any]:
         return self.backend.info()

@@ -21,11 +21,12 @@ from stages.ground.base import Grounder, GroundingError, ObjectChoice, PartChoic
 
 METHODS = ("choose_objects", "choose_part", "alternatives")  # the questions a grounder answers
 Choice = ObjectChoice | PartChoice
+_SEQUENCES = (list, tuple)
 
 
 def question_key(method: str, args: tuple | list) -> tuple:
     """Hashable: lists (objects, names tried) become tuples; order is kept (it can matter to a grounder)."""
-    return (method, *(tuple(a) if isinstance(a, list | tuple) else a for a in args))
+    return (method, *[tuple(a) if isinstance(a, _SEQUENCES) else a for a in args])
 
 
 def check_method(method: str) -> None:
@@ -101,21 +102,24 @@ class CachedGrounder:
     def info(self) -> dict[str, Any]:
         return self.backend.info()
 
+    # The three questions build their memo key directly (a memo hit is the common case: keep it short).
+
     def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
-        return self.ask("choose_objects", (task, list(objects)))
+        return copy_choice(self._answer("choose_objects", (task, list(objects)), ("choose_objects", task,
+                                                                                   tuple(objects))))
 
     def choose_part(self, task: str, object_name: str) -> PartChoice:
-        return self.ask("choose_part", (task, object_name))
+        return copy_choice(self._answer("choose_part", (task, object_name), ("choose_part", task, object_name)))
 
     def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:
-        return self.ask("alternatives", (task, object_name, list(tried)))
+        return copy_choice(self._answer("alternatives", (task, object_name, list(tried)),
+                                        ("alternatives", task, object_name, tuple(tried))))
 
     def ask(self, method: str, args: tuple) -> Any:
         """One question by method name (the whitelist is checked here: the Ray actor calls this)."""
         check_method(method)
-        with self._lock:
-            self.questions += 1
-        return copy_choice(self._answer(method, tuple(args), count=True))
+        args = tuple(list(a) if isinstance(a, _SEQUENCES) else a for a in args)
+        return copy_choice(self._answer(method, args, question_key(method, args)))
 
     def prefetch(self, calls: list[tuple[str, tuple]]) -> None:
         """Ask a batch's distinct questions together (up to `concurrency` at once): answers go into the
@@ -130,17 +134,18 @@ class CachedGrounder:
         if not todo:
             return
 
-        def one(call: tuple[str, tuple]) -> None:
+        def one(item: tuple[tuple, tuple[str, tuple]]) -> None:
+            key, (method, args) = item
             try:
-                self._answer(*call, count=False)
+                self._answer(method, args, key, count=False)
             except GroundingError:
                 pass
 
         if len(todo) == 1:
-            one(next(iter(todo.values())))
+            one(next(iter(todo.items())))
             return
         with ThreadPoolExecutor(max_workers=min(self.concurrency, len(todo))) as pool:
-            list(pool.map(one, todo.values()))
+            list(pool.map(one, todo.items()))
 
     def forget(self) -> None:
         """Drop the memo (a prompt store behind the backend is kept)."""
@@ -160,32 +165,42 @@ class CachedGrounder:
 
     # -- internals ------------------------------------------------------------------------------------
 
-    def _hit(self, found: Choice | GroundingError, count: bool) -> Choice:
-        if count:
-            with self._lock:
-                self.memo_hits += 1
+    def _hit(self, found: Choice | GroundingError) -> Choice:
         if isinstance(found, GroundingError):
             raise found
         return found
 
-    def _answer(self, method: str, args: tuple, count: bool) -> Choice:
-        key = question_key(method, args)
+    def _answer(self, method: str, args: tuple, key: tuple, count: bool = True) -> Choice:
+        """`count`: a caller's question (prefetch asks on the callers' behalf and counts nothing)."""
         found = self._memo.get(key)
         if found is not None:
-            return self._hit(found, count)
+            if count:
+                with self._lock:
+                    self.questions += 1
+                    self.memo_hits += 1
+            return self._hit(found)
+        if count:
+            with self._lock:
+                self.questions += 1
         canonical_key = getattr(self.backend, "canonical_key", None)
         canon = canonical_key(method, args) if callable(canonical_key) else key
         found = self._canonical.get(canon)
         if found is not None:  # the same prompt asked with the names in another order
             self._memo[key] = found
-            return self._hit(found, count)
+            return self._counted_hit(found, count)
         return self._coalescer.run(canon, lambda: self._resolve(method, args, key, canon, count))
+
+    def _counted_hit(self, found: Choice | GroundingError, count: bool) -> Choice:
+        if count:
+            with self._lock:
+                self.memo_hits += 1
+        return self._hit(found)
 
     def _resolve(self, method: str, args: tuple, key: tuple, canon: Hashable, count: bool) -> Choice:
         found = self._canonical.get(canon)  # answered while this caller waited to own the question
         if found is not None:
             self._memo[key] = found
-            return self._hit(found, count)
+            return self._counted_hit(found, count)
         try:
             choice = getattr(self.backend, method)(*args)
         except GroundingError as exc:

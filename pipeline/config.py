@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from stages.grasp.base import DEFAULT_GRASP_TASKS
+from stages.ground.base import MODES
 from stages.registry import split_spec
 from storage.errors import ConfigError
 
@@ -42,7 +44,7 @@ class SegmenterSection:
 @dataclass
 class GroundingSection:
     backend: str = "table:builtin"
-    mode: str = "full"  # full | no_reprompt | vlm_only (the paper's Table III ablations)
+    mode: str = "full"  # one of stages.ground.base.MODES (the paper's Table III ablations)
     max_reprompts: int = 2
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -50,7 +52,7 @@ class GroundingSection:
 @dataclass
 class GraspSection:
     backend: str = "antipodal"  # or "none"
-    tasks: list[str] = field(default_factory=lambda: ["grasp", "wrap-grasp", "hold", "pick_up", "lift", "carry"])
+    tasks: list[str] = field(default_factory=lambda: list(DEFAULT_GRASP_TASKS))
     options: dict[str, Any] = field(default_factory=dict)
 
 
@@ -69,7 +71,6 @@ class RunConfig:
 _SECTIONS = {f.name: f for f in fields(RunConfig)}
 _OPEN_SECTIONS = {"detector", "segmenter", "grounding", "grasp"}  # unknown keys become backend options
 _GRASP_OFF = ("none", "off", "")
-_MODES = ("full", "no_reprompt", "vlm_only")
 # The checked range of every numeric key of the fixed sections, and the mode's values.
 _RANGES: dict[tuple[str, str], tuple[int, int]] = {
     ("run", "workers"): (1, 4096),
@@ -84,8 +85,8 @@ def _check_value(section: str, key: str, value: Any) -> None:
     bounds = _RANGES.get((section, key))
     if bounds is not None and not bounds[0] <= value <= bounds[1]:
         raise ConfigError(f"[{section}] {key}: bad value {value!r} (must be in [{bounds[0]}, {bounds[1]}])")
-    if (section, key) == ("grounding", "mode") and value not in _MODES:
-        raise ConfigError(f"[{section}] {key}: bad value {value!r} (one of {', '.join(_MODES)})")
+    if (section, key) == ("grounding", "mode") and value not in MODES:
+        raise ConfigError(f"[{section}] {key}: bad value {value!r} (one of {', '.join(MODES)})")
 
 
 def _check_type(section: str, key: str, value: Any, hint: Any) -> Any:

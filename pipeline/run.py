@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import fcntl
-import re
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -21,7 +20,7 @@ from typing import Any
 import pyarrow as pa
 
 from manifests.io import read_manifest
-from pipeline.build import backend_specs, grounder_options, uses_grounder, validate_backends
+from pipeline.build import backend_specs, grounder_options, run_context, uses_grounder, validate_backends
 from pipeline.config import RunConfig, redacted, with_absolute_paths
 from pipeline.progress import record_bar
 from pipeline.records import finalize
@@ -40,11 +39,13 @@ from storage.run_folder import (
     written_keys,
 )
 
-_SPEC_ERROR_LINE = re.compile(r"storage\.errors\.SpecError: ([^\n]+)")
-
 
 def usage_error_in(exc: BaseException) -> BaseException | None:
-    """The SpecError (a backend that cannot be built or loaded) behind an exception Ray wraps, if any."""
+    """The SpecError (a backend that cannot be built or loaded) behind an exception Ray wraps, if any.
+
+    A stage actor whose backend fails to load keeps the SpecError and raises it on its first batch
+    (pipeline/actors.py), so it reaches here as an exception: Ray's task error is a subclass of the error
+    it carries (as `cause`), with Ray's traceback as its text; the SpecError itself is the cause."""
     seen: set[int] = set()
     todo = [exc]
     while todo:
@@ -52,12 +53,8 @@ def usage_error_in(exc: BaseException) -> BaseException | None:
         if e is None or id(e) in seen:
             continue
         seen.add(id(e))
-        if isinstance(e, SpecError):
+        if isinstance(e, SpecError) and not isinstance(getattr(e, "cause", None), SpecError):
             return e
-        # An actor that died in __init__ (a model that cannot load) carries its cause only as text.
-        found = _SPEC_ERROR_LINE.findall(str(getattr(e, "error_msg", "") or ""))
-        if found:
-            return SpecError(found[-1].strip())
         todo.extend(x for x in (getattr(e, "cause", None), e.__cause__, e.__context__) if isinstance(x, BaseException))
     return None
 
@@ -204,8 +201,8 @@ def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
         return
     from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
 
-    options = grounder_options(run.config, run.out)
-    actor = start_grounder_actor(uuid.uuid4().hex[:12], run.config.grounding.backend, options)
+    actor = start_grounder_actor(uuid.uuid4().hex[:12], run.config.grounding.backend,
+                                 grounder_options(run.config), run_context(run.config, run.out))
     try:
         yield RemoteGrounder(actor)
     finally:

@@ -239,7 +239,9 @@ def _strip_object(name: str, object_name: str) -> str:
 
 
 def _part_names(raw: list[str], object_name: str, exclude: list[str]) -> list[str]:
-    skip = {name_key(e) for e in exclude}
+    # Part names are free text for the segmenter: "blades" is another prompt than "blade", so only case and
+    # spacing make a name one already tried (object names, in contrast, map back by `name_key`).
+    skip = {" ".join(e.lower().split()) for e in exclude}
     out: list[str] = []
     for r in raw:
         name = _strip_object(r, object_name)
@@ -247,7 +249,7 @@ def _part_names(raw: list[str], object_name: str, exclude: list[str]) -> list[st
             continue
         if len(name.split()) > _MAX_PART_WORDS:
             raise ParseError(f"part name {name!r} is not a name (more than {_MAX_PART_WORDS} words)")
-        if name_key(name) not in skip and name_key(name) not in {name_key(o) for o in out}:
+        if name not in skip and name not in out:
             out.append(name)
     return out
 

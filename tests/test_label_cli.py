@@ -62,14 +62,17 @@ def test_the_quiet_log_level_stays_in_the_driver(ray_local):
     """Ray's own processes (raylet, GCS, workers) keep their log levels: none of them gets the driver's."""
     if BACKEND_LOG_LEVEL_ENV in os.environ:
         pytest.skip("the user set the level for every process")
-    children = psutil.Process().children(recursive=True)
-    assert any("raylet" in p.name() for p in children)
-    for proc in children:
+    ray_procs = []
+    for proc in psutil.Process().children(recursive=True):
         try:
-            env = proc.environ()
+            cmd = " ".join(proc.cmdline())
+            if "raylet" in cmd or "gcs_server" in cmd or "default_worker.py" in cmd:
+                ray_procs.append((cmd[:80], proc.environ()))
         except (psutil.AccessDenied, psutil.NoSuchProcess):
-            continue
-        assert BACKEND_LOG_LEVEL_ENV not in env, proc.name()
+            continue  # other tests' subprocesses come and go; only Ray's own processes are judged
+    assert any("raylet" in cmd for cmd, _ in ray_procs)
+    for cmd, env in ray_procs:
+        assert BACKEND_LOG_LEVEL_ENV not in env, cmd
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,14 @@ from cache.table import TableExportError, table_toml
 
 cache_app = typer.Typer(
     name="cache",
-    help="The prompt store: stats, export/import JSONL, clear, and export as a grounding table.",
+    help="""The prompt store: stats, export/import JSONL, clear, and export as a grounding table.
+
+    Examples:
+
+        oval cache stats -s runs/umd
+
+        oval cache table -s runs/umd -o grounding.toml
+    """,
     no_args_is_help=True,
 )
 
@@ -47,7 +54,14 @@ def _store_dir(path: Path, must_exist: bool = True) -> Path:
 
 @cache_app.command("stats")
 def stats(store: StoreOpt, as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
-    """How many answers the store holds, by prompt kind and model, and their tokens."""
+    """How many answers the store holds, by prompt kind and model, and their tokens.
+
+    Examples:
+
+        oval cache stats -s runs/umd
+
+        oval cache stats -s runs/umd/prompt-store --json
+    """
     try:
         st = _reader(store).stats()
     except StoreError as exc:
@@ -66,7 +80,12 @@ def stats(store: StoreOpt, as_json: Annotated[bool, typer.Option("--json", help=
 
 @cache_app.command("export")
 def export(file: Annotated[Path, typer.Argument(help="JSONL file to write.")], store: StoreOpt) -> None:
-    """Write every entry as one JSON line (sorted by key)."""
+    """Write every entry as one JSON line (sorted by key).
+
+    Examples:
+
+        oval cache export answers.jsonl -s runs/umd
+    """
     try:
         n = _reader(store).export_jsonl(file)
     except StoreError as exc:
@@ -83,9 +102,18 @@ def import_(
         "--skip-bad", help="Import the good lines and report the bad ones (default: a bad line imports nothing).",
     )] = False,
 ) -> None:
-    """Add entries from a JSONL export. Every field of every line is checked (types, sizes, the key is its
-    request's digest); a bad line is reported with its line number and nothing is imported, unless
-    --skip-bad."""
+    """Add entries from a JSONL export.
+
+    Every field of every line is checked (types, sizes, the key is its
+    request's digest); a bad line is reported with its line number and
+    nothing is imported, unless --skip-bad.
+
+    Examples:
+
+        oval cache import answers.jsonl -s runs/new
+
+        oval cache import answers.jsonl -s runs/new --skip-bad --overwrite
+    """
     bad: list[str] = []
 
     def report(message: str) -> None:
@@ -104,7 +132,12 @@ def import_(
 
 @cache_app.command("clear")
 def clear(store: StoreOpt, yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask.")] = False) -> None:
-    """Delete every entry."""
+    """Delete every entry.
+
+    Examples:
+
+        oval cache clear -s runs/umd --yes
+    """
     path = _store_dir(store)
     if not yes and not typer.confirm(f"delete every entry in {path}?"):
         raise typer.Exit(1)
@@ -121,7 +154,14 @@ def table(
     store: StoreOpt,
     model: Annotated[str | None, typer.Option("--model", help="Which model (when the store holds several).")] = None,
 ) -> None:
-    """Write the store's decisions as a grounding table; replay it with `--grounding table:FILE`."""
+    """Write the store's decisions as a grounding table; replay it with `--grounding table:FILE`.
+
+    Examples:
+
+        oval cache table -s runs/umd -o grounding.toml
+
+        oval label umd.parquet -o runs/replay --grounding table:grounding.toml
+    """
     try:
         text, counts = table_toml(list(_reader(store).entries()), model)
     except (TableExportError, StoreError) as exc:

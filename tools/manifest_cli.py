@@ -15,7 +15,17 @@ from manifests.io import write_manifest
 from manifests.umd import build_umd_manifest
 from tools.errors import usage_errors
 
-app = typer.Typer(help="Build a manifest (one Parquet row per work item) from a dataset root or folder.")
+app = typer.Typer(
+    help="""Build a manifest (one Parquet row per work item) from a dataset root or folder.
+
+    Examples:
+
+        oval manifest umd part-affordance-dataset -o umd.parquet
+
+        oval manifest folder shots/ --objects mug,knife -o m.parquet
+    """,
+    no_args_is_help=True,
+)
 
 Out = Annotated[Path, typer.Option("-o", "--out", help="Manifest file to write (.parquet).")]
 

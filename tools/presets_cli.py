@@ -13,7 +13,14 @@ from tools.errors import usage_errors
 def presets_command(
     name: Annotated[str | None, typer.Argument(help="Print this preset's TOML (a run.toml you can copy).")] = None,
 ) -> None:
-    """List the presets `oval label --preset NAME` accepts, with the checkpoints each downloads on first use."""
+    """List the presets `oval label --preset NAME` accepts, with the checkpoints each downloads on first use.
+
+    Examples:
+
+        oval presets
+
+        oval presets oval-prompt > run.toml
+    """
     with usage_errors():
         if name:
             typer.echo(preset_text(name), nl=False)

@@ -9,6 +9,8 @@ import typer
 
 from storage.errors import RunError
 from tools.audit.report import DEFAULT_SAMPLE, build_report
+from tools.errors import usage_errors
+from tools.progress import ProgressOpt
 
 
 def audit(
@@ -36,7 +38,7 @@ def audit(
     max_side: Annotated[
         int, typer.Option("--max-side", min=64, help="Longest side of the overlays (px).")
     ] = 640,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
     gt: Annotated[
         bool,
         typer.Option("--gt/--no-gt", help="Outline the ground truth (when the manifest has it), with IoU."),
@@ -83,7 +85,7 @@ def audit(
 
         oval audit runs/umd -o by-item --sort item --all
     """
-    try:
+    with usage_errors(RunError, ValueError):
         index = build_report(
             out,
             output,
@@ -96,7 +98,4 @@ def audit(
             with_gt=gt,
             sort=sort,
         )
-    except (RunError, ValueError) as exc:
-        typer.echo(f"oval audit: {exc}", err=True)
-        raise typer.Exit(2) from exc
     typer.echo(str(index.resolve()))

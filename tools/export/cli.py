@@ -12,7 +12,17 @@ from tools.export.masks import masks
 from tools.export.planar import cornell, jacquard
 from tools.export.yolo import yolo_seg
 
-app = typer.Typer(help="Export a run's records to other formats.", no_args_is_help=True)
+app = typer.Typer(
+    help="""Export a run's records to other formats.
+
+    Examples:
+
+        oval export coco runs/umd -o coco.json
+
+        oval export masks runs/umd -o masks/
+    """,
+    no_args_is_help=True,
+)
 
 app.command("coco")(coco)
 app.command("graspnet")(graspnet)

@@ -28,6 +28,7 @@ from schemas.vocab import AGD20K_SEEN, UMD_AFFORDANCE_IDS
 from storage.atomic import atomic_write_text
 from storage.errors import RunError
 from storage.run_folder import read_records
+from tools.progress import ProgressOpt
 
 COLUMNS = [
     "item_id",
@@ -361,7 +362,7 @@ def coco(
     status: Annotated[
         list[str] | None, typer.Option("--status", help="Only records with this status (repeatable).")
     ] = None,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Export a run's part masks as COCO instances (RLE masks, boxes).
 

@@ -34,6 +34,7 @@ import typer
 from storage.atomic import atomic_folder, atomic_write
 from storage.errors import RunError
 from tools.export.graspnet import grasp_records, unique_files, write_index
+from tools.progress import ProgressOpt, progress_bar
 
 FRANKA_GRIPPER_DEPTH = 0.1034  # Contact-GraspNet's distance from the gripper frame to the baseline (m)
 
@@ -83,6 +84,7 @@ def export_contact_graspnet(
     gripper_depth: float = FRANKA_GRIPPER_DEPTH,
     layout: Layout | str = Layout.PLAIN,
     segment_id: int = 1,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Write the Contact-GraspNet npz files of the run in `out_dir` under `dest`; returns a summary."""
     if not np.isfinite(gripper_depth) or gripper_depth < 0:
@@ -91,7 +93,7 @@ def export_contact_graspnet(
     planned = unique_files(grasp_records(out_dir), ".npz")
     entries = []
     with atomic_folder(Path(dest)) as tmp:
-        for r, file in planned:
+        for r, file in progress_bar(planned, desc="export contact-graspnet", unit="rec", enabled=progress):
             arrays = contact_graspnet_arrays(r["grasps"], gripper_depth)
             if layout is Layout.CGN:
                 arrays = cgn_layout(arrays, segment_id)
@@ -132,6 +134,7 @@ def contact_graspnet(
         ),
     ] = Layout.PLAIN,
     segment_id: Annotated[int, typer.Option("--segment-id", help="The segment id key of the cgn layout.")] = 1,
+    progress: ProgressOpt = True,
 ) -> None:
     """Export a run's grasps as Contact-GraspNet npz files, one per record.
 
@@ -148,5 +151,5 @@ def contact_graspnet(
     from tools.errors import usage_errors
 
     with usage_errors(RunError, FileExistsError):
-        summary = export_contact_graspnet(out, output, gripper_depth, layout, segment_id)
+        summary = export_contact_graspnet(out, output, gripper_depth, layout, segment_id, progress)
     typer.echo(f"wrote {summary['files']} files ({summary['grasps']} grasps) to {output}")

@@ -26,6 +26,7 @@ from storage.atomic import atomic_folder, atomic_write
 from storage.errors import RunError
 from storage.paths import check_plan, record_path
 from storage.run_folder import read_records
+from tools.progress import ProgressOpt, progress_bar
 
 COLUMNS = ["item_id", "task", "status", "object_label", "grasps", "grasp_frame", "world_from_camera"]
 MU_GRID = np.round(np.arange(1, 11) / 10.0, 1)
@@ -86,7 +87,9 @@ def write_index(dest: Path, entries: list[dict[str, Any]]) -> None:
     atomic_write(dest / "index.jsonl", lambda fh: fh.write(text.encode("utf-8")))
 
 
-def export_graspnet(out_dir: Path, dest: Path, score: ScoreMode | str = "score") -> dict[str, Any]:
+def export_graspnet(
+    out_dir: Path, dest: Path, score: ScoreMode | str = "score", progress: bool = False
+) -> dict[str, Any]:
     """Write the GraspNet arrays of the run in `out_dir` under `dest`; returns a summary."""
     rows = grasp_records(out_dir)
     objects = sorted({r["object_label"] for r in rows if r["object_label"]})
@@ -94,7 +97,7 @@ def export_graspnet(out_dir: Path, dest: Path, score: ScoreMode | str = "score")
     planned = unique_files(rows, ".npy")
     entries = []
     with atomic_folder(Path(dest)) as tmp:
-        for r, file in planned:
+        for r, file in progress_bar(planned, desc="export graspnet", unit="rec", enabled=progress):
             oid = object_id.get(r["object_label"], -1)
             arr = graspnet_array(r["grasps"], oid, score)
             atomic_write(tmp / file, lambda fh, arr=arr: np.save(fh, arr))
@@ -125,6 +128,7 @@ def graspnet(
         ScoreMode,
         typer.Option("--score", help="Column 0: the planner's score, or GraspNet's 1.1 - min friction."),
     ] = ScoreMode.SCORE,
+    progress: ProgressOpt = True,
 ) -> None:
     """Export a run's grasps as GraspNet-1Billion (N, 17) arrays, one .npy per record.
 
@@ -139,5 +143,5 @@ def graspnet(
     from tools.errors import usage_errors
 
     with usage_errors(RunError, FileExistsError):
-        summary = export_graspnet(out, output, score)
+        summary = export_graspnet(out, output, score, progress)
     typer.echo(f"wrote {summary['files']} files ({summary['grasps']} grasps) to {output}")

@@ -27,6 +27,7 @@ from storage.atomic import atomic_write_text
 from storage.errors import InputError, RunError
 from storage.run_folder import read_records
 from tools.export.label_studio_brush import encode
+from tools.progress import ProgressOpt
 
 COLUMNS = [
     "item_id",
@@ -203,7 +204,7 @@ def export_label_studio(
     root = (document_root or Path(os.path.commonpath(folders))).resolve()
     out = [
         task_of(r, scores[i], flags[i], root)
-        for r, i in tqdm(list(zip(rows, keep, strict=True)), desc="export: label-studio", disable=not progress)
+        for r, i in tqdm(list(zip(rows, keep, strict=True)), desc="export label-studio", disable=not progress)
     ]
     dest.mkdir(parents=True, exist_ok=True)
     atomic_write_text(dest / "tasks.json", json.dumps(out))
@@ -234,7 +235,7 @@ def label_studio(
             show_default=False,
         ),
     ] = None,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Label Studio tasks (part mask and object box as a prediction) and the labelling config.
 

@@ -26,6 +26,7 @@ from storage.atomic import atomic_folder, atomic_write_bytes, atomic_write_text
 from storage.errors import RunError
 from storage.paths import check_plan, prediction_relpath
 from storage.run_folder import read_records
+from tools.progress import ProgressOpt
 
 COLUMNS = ["item_id", "task", "status", "mask", "split"]
 OWN_FILES = ("index.jsonl",)
@@ -75,7 +76,7 @@ def masks(
     split: Annotated[
         list[str] | None, typer.Option("--split", help="Only records of this split (repeatable).")
     ] = None,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Export a run's part masks as PNGs DIR/<image_id>/<task>.png (0/255).
 

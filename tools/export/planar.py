@@ -37,6 +37,7 @@ from storage.errors import InputError, RunError
 from storage.paths import check_plan, safe_component
 from storage.run_folder import load_run_json, read_records
 from tools.export.yolo import image_name
+from tools.progress import ProgressOpt
 
 COLUMNS = ["item_id", "task", "status", "grasps", "rgb_path", "depth_path", "intrinsics", "split"]
 DEFAULT_FINGER_WIDTH = 0.01  # m, the planner's default
@@ -216,7 +217,6 @@ FingerOpt = Annotated[
     float | None,
     typer.Option("--finger-width", help="Finger width (m) for the jaw size; default: the run's [grasp] finger_width."),
 ]
-ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")]
 
 
 def cornell(

@@ -36,6 +36,7 @@ from storage.errors import RunError
 from storage.paths import bounded, check_plan, safe_component
 from storage.run_folder import read_records
 from tools.export.coco import CategoryMode, category_ids
+from tools.progress import ProgressOpt
 
 COLUMNS = ["item_id", "task", "status", "mask", "split", "source", "rgb_path"]
 IMAGE_SUFFIXES = {".bmp", ".dng", ".jpeg", ".jpg", ".mpo", ".png", ".tif", ".tiff", ".webp", ".pfm"}
@@ -161,7 +162,7 @@ def yolo_seg(
     copy_images: Annotated[
         bool, typer.Option("--copy-images", help="Copy the images instead of linking to them.")
     ] = False,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Export a run's part masks as an Ultralytics YOLO segmentation dataset.
 

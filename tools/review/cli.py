@@ -14,7 +14,13 @@ from tools.review.decisions import read_decisions
 from tools.review.label_studio import read_label_studio
 
 app = typer.Typer(
-    help="Bring a review back: write a reviewed copy of a run (OUT is never modified).", no_args_is_help=True
+    help="""Bring a review back: write a reviewed copy of a run (OUT is never modified).
+
+    Examples:
+
+        oval import decisions decisions.jsonl --run runs/umd -o runs/umd-reviewed
+    """,
+    no_args_is_help=True,
 )
 
 RunOpt = Annotated[Path, typer.Option("--run", help="The run that was reviewed (OUT).", show_default=False)]

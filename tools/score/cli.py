@@ -10,9 +10,17 @@ from typing import Annotated
 import typer
 
 from schemas.vocab import AGD20K_SEEN, UMD_AFFORDANCE_IDS
+from tools.progress import ProgressOpt
 
 score_app = typer.Typer(
-    help="Score a run (or other methods' PNG outputs): UMD weighted F-measure, AGD20K KLD/SIM/NSS.",
+    help="""Score a run (or other methods' PNG outputs): UMD weighted F-measure, AGD20K KLD/SIM/NSS.
+
+    Examples:
+
+        oval score umd runs/umd
+
+        oval score agd20k runs/agd -f markdown
+    """,
     no_args_is_help=True,
 )
 
@@ -27,6 +35,15 @@ ChartOpt = Annotated[Path | None, typer.Option("--chart", help="write a PNG bar 
 WorkersOpt = Annotated[int, typer.Option("--workers", "-j", help="processes (0 = all cores)")]
 ItemsOpt = Annotated[Path | None, typer.Option("--save-items", help="write every per-image score to this CSV")]
 OutputOpt = Annotated[Path | None, typer.Option("--output", "-o", help="write the report here, not stdout")]
+
+
+def _score(inputs, settings, workers: int, progress: bool):
+    from tools.progress import progress_bar
+    from tools.score.corpus import score_corpus
+
+    desc = f"score {settings.benchmark}"
+    with progress_bar(desc=desc, unit="img", total=len(inputs.units), enabled=progress) as bar:
+        return score_corpus(inputs.units, settings, workers or None, progress=bar.update)
 
 
 def _fail(msg: str) -> None:
@@ -112,17 +129,27 @@ def umd_cmd(
     workers: WorkersOpt = 0,
     save_items: ItemsOpt = None,
     output: OutputOpt = None,
+    progress: ProgressOpt = True,
 ) -> None:
-    """Weighted F-measure per affordance and their average, laid out like the paper's Table I."""
+    """Weighted F-measure per affordance and their average, laid out like the paper's Table I.
+
+    Examples:
+
+        oval score umd runs/umd
+
+        oval score umd runs/umd --protocol myers -f json -o scores.json
+
+        oval score umd --manifest umd-test.parquet --predictions preds/ --by object
+    """
     from tools.score import aggregate, report
-    from tools.score.corpus import Settings, score_corpus
+    from tools.score.corpus import Settings
 
     _check_choice("--protocol", protocol, ("full", "myers"))
     _check_choice("--format", fmt, report.FORMATS)
     _check_choice("--by", by, aggregate.BY_CHOICES)
     inputs = _inputs(out, predictions, manifest, split, True, set(UMD_AFFORDANCE_IDS))
     settings = Settings("umd", protocol=protocol)
-    scored = score_corpus(inputs.units, settings, workers or None)
+    scored = _score(inputs, settings, workers, progress)
     rep = report.umd_report(scored, settings, by, inputs.notes)
     if chart is not None:
         from tools.score.chart import umd_chart
@@ -161,10 +188,20 @@ def agd20k_cmd(
     workers: WorkersOpt = 0,
     save_items: ItemsOpt = None,
     output: OutputOpt = None,
+    progress: ProgressOpt = True,
 ) -> None:
-    """KLD, SIM and NSS over the test images with GT, per split (seen / unseen)."""
+    """KLD, SIM and NSS over the test images with GT, per split (seen / unseen).
+
+    Examples:
+
+        oval score agd20k runs/agd
+
+        oval score agd20k runs/agd --variant crossview --heatmap-sigma 0,4,16
+
+        oval score agd20k --manifest agd-unseen.parquet --predictions preds/ -f csv
+    """
     from tools.score import aggregate, report
-    from tools.score.corpus import Settings, score_corpus
+    from tools.score.corpus import Settings
     from tools.score.saliency import VARIANTS
 
     _check_choice("--variant", variant, VARIANTS)
@@ -172,7 +209,7 @@ def agd20k_cmd(
     _check_choice("--by", by, aggregate.BY_CHOICES)
     settings = Settings("agd20k", variant=variant, sigmas=_sigmas(heatmap_sigma))
     inputs = _inputs(out, predictions, manifest, split, False, set(AGD20K_SEEN))
-    scored = score_corpus(inputs.units, settings, workers or None)
+    scored = _score(inputs, settings, workers, progress)
     rep = report.agd20k_report(scored, settings, by, inputs.notes)
     if chart is not None:
         from tools.score.chart import agd20k_chart

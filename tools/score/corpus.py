@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -124,18 +125,31 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)  # one process per core already
 
 
-def score_corpus(units: list[Unit], settings: Settings, workers: int | None = None, chunk: int = 32) -> Scored:
+def score_corpus(
+    units: list[Unit],
+    settings: Settings,
+    workers: int | None = None,
+    chunk: int = 32,
+    progress: Callable[[int], object] | None = None,
+) -> Scored:
     """Score every unit; `workers` processes (default: all cores), in chunks of `chunk` units.
 
     Small inputs (or workers=1) run in this process: a pool's start-up costs more than it saves.
+    `progress(n)` is told each time n more units are scored (a tqdm bar's `update`).
     """
     workers = workers or os.cpu_count() or 1
-    if workers <= 1 or len(units) <= chunk:
-        return _score_chunk(units, settings)
-    chunks = [units[i : i + chunk] for i in range(0, len(units), chunk)]
     out = Scored()
+    if workers <= 1 or len(units) <= chunk:
+        for u in units:
+            out.extend(score_unit(u, settings))
+            if progress is not None:
+                progress(1)
+        return out
+    chunks = [units[i : i + chunk] for i in range(0, len(units), chunk)]
     ctx = mp.get_context("spawn")  # no fork of a process that may hold threads (cv2, pyarrow)
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
-        for part in pool.map(_score_chunk, chunks, [settings] * len(chunks)):
+        for part, size in zip(pool.map(_score_chunk, chunks, [settings] * len(chunks)), map(len, chunks), strict=True):
             out.extend(part)
+            if progress is not None:
+                progress(size)
     return out

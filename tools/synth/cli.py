@@ -7,7 +7,17 @@ from typing import Annotated
 
 import typer
 
-app = typer.Typer(help="Write synthetic data sets in public layouts.", no_args_is_help=True)
+from tools.progress import ProgressOpt, progress_bar
+
+app = typer.Typer(
+    help="""Write synthetic data sets in public layouts.
+
+    Examples:
+
+        oval synth umd data/synth-umd -n 34
+    """,
+    no_args_is_help=True,
+)
 
 
 @app.command("umd")
@@ -23,16 +33,27 @@ def umd(
     workers: Annotated[int, typer.Option("--workers", "-j", min=1,
                                          help="Render in this many processes (same files; pays off for "
                                               "hundreds of frames on an idle machine).")] = 1,
+    progress: ProgressOpt = True,
 ) -> None:
-    """Procedural tools with part-affordance labels, ray-cast at UMD's intrinsics, in UMD's file layout."""
-    from tools.synth.umd import ProgressPrinter, resolve_categories, synth_umd
+    """Procedural tools with part-affordance labels, ray-cast at UMD's intrinsics, in UMD's file layout.
+
+    Examples:
+
+        oval synth umd data/synth-umd -n 34 --seed 0
+
+        oval synth umd data/knives -n 8 --categories knife,saw --no-depth-noise
+
+        oval manifest umd data/synth-umd -o synth.parquet
+    """
+    from tools.synth.umd import resolve_categories, synth_umd
 
     try:
         cats = resolve_categories(categories.split(",")) if categories.strip() else None
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--categories") from exc
-    paths = synth_umd(out, scenes, seed, cats, depth_noise=depth_noise, workers=workers,
-                      progress=ProgressPrinter())
+    with progress_bar(desc="synth umd", unit="frame", total=scenes, enabled=progress) as bar:
+        paths = synth_umd(out, scenes, seed, cats, depth_noise=depth_noise, workers=workers,
+                          progress=lambda done, total, path: bar.update(done - bar.n))
     dirs = sorted({p.parent.name for p in paths})
     typer.echo(f"wrote {len(paths)} frames in {len(dirs)} tool dirs under {out / 'tools'}; "
                f"splits: {out / 'category_split.txt'}, {out / 'novel_split.txt'}")

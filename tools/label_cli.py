@@ -12,6 +12,7 @@ from pipeline.run import label
 from pipeline.summary import exit_code, format_summary
 from storage.errors import RunError
 from tools.errors import usage_errors
+from tools.progress import ProgressOpt
 
 
 def _overrides(**flags: Any) -> dict[str, dict[str, Any]]:
@@ -52,7 +53,7 @@ def label_command(
     mode: Annotated[str | None, typer.Option(help="Grounding mode: full | no_reprompt | vlm_only.")] = None,
     max_reprompts: Annotated[int | None, typer.Option(help="Re-prompt rounds when a part gives no mask.")] = None,
     grasp: Annotated[str | None, typer.Option(help="Grasp planner: antipodal | none.")] = None,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
     strict: Annotated[
         bool, typer.Option("--strict", help="Exit 1 when any record is not ok (no_object, no_grasp, ... too).")
     ] = False,

@@ -30,10 +30,10 @@ def umd(
                                             help="Comma-separated UMD categories (default: all 17).")] = "",
     depth_noise: Annotated[bool, typer.Option("--depth-noise/--no-depth-noise",
                                               help="Kinect-like axial depth noise.")] = True,
+    progress: ProgressOpt = True,
     workers: Annotated[int, typer.Option("--workers", "-j", min=1,
                                          help="Render in this many processes (same files; pays off for "
                                               "hundreds of frames on an idle machine).")] = 1,
-    progress: ProgressOpt = True,
 ) -> None:
     """Procedural tools with part-affordance labels, ray-cast at UMD's intrinsics, in UMD's file layout.
 

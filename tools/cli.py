@@ -95,11 +95,11 @@ app = typer.Typer(
 
     Example workflow (each command's --help has more):
 
-      1. oval manifest umd UMD_ROOT -o m.parquet    (no data yet? oval synth umd UMD_ROOT first)
+      1. oval manifest umd DATA -o m.parquet   (no data? first oval synth umd DATA)
 
       2. oval label m.parquet -o OUT --preset oval-prompt
 
-      3. oval audit OUT -o REPORT   |   oval score umd OUT   |   oval export coco OUT -o coco.json
+      3. oval audit OUT -o rep/, oval score umd OUT, oval export coco OUT -o c.json
     """,
     no_args_is_help=True,
     pretty_exceptions_enable=False,

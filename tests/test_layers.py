@@ -28,9 +28,9 @@ ALLOWED: dict[str, set[str]] = {
     "tools/synth": RUN_READERS,
     "tools/errors": {"storage", "manifests"},
     "tools/progress": set(),
-    "tools/manifest_cli": {"manifests", "tools/errors"},
-    "tools/label_cli": {"pipeline", "storage", "tools/errors"},
-    "tools/presets_cli": {"pipeline", "tools/errors"},
+    "tools/manifest_cli": {"manifests", "tools/errors", "tools/progress"},
+    "tools/label_cli": {"pipeline", "storage", "tools/errors", "tools/progress"},
+    "tools/presets_cli": {"pipeline", "tools/errors", "tools/progress"},
 }
 FREE = {"tools/cli", "tools/bench", "tools/__init__"}  # the command tree and the benchmarks may use every floor but Ray
 

@@ -216,3 +216,38 @@ def agd20k_cmd(
 
         agd20k_chart(aggregate.agd20k_table(scored.rows), chart, variant)
     _finish(scored, rep, fmt, output, save_items)
+
+
+@score_app.command("review")
+def review_cmd(
+    out: Annotated[Path, typer.Argument(help="the run whose pseudo-labels are judged (the -o of `oval label`)")],
+    reviewed: Annotated[Path, typer.Argument(help="its reviewed copy (the -o of `oval import ... --run OUT`)")],
+    fmt: FormatOpt = "table",
+    output: OutputOpt = None,
+    progress: ProgressOpt = True,
+) -> None:
+    """How good were the pseudo-labels: OUT's masks scored against the reviewed masks of REVIEWED.
+
+    Accepted and corrected records are scored (weighted F-measure, IoU); rejected ones count against the
+    kept share; needs-fix and unreviewed records are counted only.
+
+    Examples:
+
+        oval import label-studio project.json --run runs/umd -o runs/umd-reviewed
+
+        oval score review runs/umd runs/umd-reviewed
+
+        oval score review runs/umd runs/umd-reviewed -f json -o review-scores.json
+    """
+    from storage.errors import RunError
+    from tools.progress import progress_bar
+    from tools.score import report
+    from tools.score.reviewed import review_report
+
+    _check_choice("--format", fmt, report.FORMATS)
+    try:
+        with progress_bar(desc="score review", unit="rec", total=None, enabled=progress) as bar:
+            result = review_report(out, reviewed, bar.update)
+    except RunError as exc:
+        _fail(str(exc))
+    _emit(report.render(result, fmt), output)

@@ -23,7 +23,8 @@ from tools.cli import app
 from tools.export import label_studio_brush as brush
 from tools.export.label_studio import LABEL_CONFIG, export_label_studio
 
-pytestmark = pytest.mark.labelstudio
+# The server takes ~30 s to start on a quiet machine, minutes on a loaded one.
+pytestmark = [pytest.mark.labelstudio, pytest.mark.timeout(1200)]
 
 BINARY = find_binary()
 

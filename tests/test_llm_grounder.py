@@ -197,14 +197,20 @@ def test_openai_without_a_key_is_a_clear_error(monkeypatch):
 
 
 def test_prefetch_sends_distinct_questions_concurrently(tmp_path):
-    import time
+    # Each answer waits until all three distinct questions are in flight at once: sent one after another,
+    # the first would wait in vain and the barrier would break (no wall-clock budget, so load cannot fail it).
+    brain = PaperBrain(TABLE)
+    together = threading.Barrier(3, timeout=60)
 
-    with LLMServer(PaperBrain(TABLE, slow_s=0.3)) as srv:
+    def answer(body):
+        together.wait()
+        return brain(body)
+
+    with LLMServer(answer) as srv:
         g = grounder(srv, tmp_path / "s")
         calls = [("choose_part", ("cut", "knife")), ("choose_part", ("grasp", "mug")),
                  ("choose_objects", ("cut", ["knife", "scissors"])), ("choose_part", ("cut", "knife"))]
-        t = time.perf_counter()
         g.prefetch(calls)
-        assert time.perf_counter() - t < 3 * 0.3
+        assert not together.broken
         assert len(srv.requests) == 3
         assert g.choose_part("grasp", "mug").parts == ["handle"] and len(srv.requests) == 3

@@ -61,6 +61,19 @@ class UnsafeStoreError(StoreError):
     made by something else, and is refused before any of it is read."""
 
 
+STORE_ENV = "OVAL_PROMPT_STORE"  # the user-level store's directory, when set
+
+
+def default_store_dir(env: dict[str, str] | None = None) -> Path:
+    """The user-level prompt store shared by all runs: $OVAL_PROMPT_STORE, else
+    $XDG_CACHE_HOME/oval-prompt/prompt-store, else ~/.cache/oval-prompt/prompt-store (as HF_HOME does)."""
+    env = os.environ if env is None else env
+    if env.get(STORE_ENV):
+        return Path(env[STORE_ENV]).expanduser()
+    base = Path(env["XDG_CACHE_HOME"]).expanduser() if env.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return base / "oval-prompt" / "prompt-store"
+
+
 def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
 

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from cache.store import default_store_dir
 from pipeline.chain import BY_NAME, check_chain, enabled_stages
 from pipeline.config import RunConfig
 from schemas.record import BACKENDS_STRUCT
@@ -28,12 +29,21 @@ def make_detector(spec: str, **options: Any) -> Detector:
     return DETECTORS.create(spec, **options)
 
 
+def shared_store(out: Path) -> Path:
+    """The store a run uses when [grounding] store is unset: the user-level one shared by all runs
+    (cache/store.py:default_store_dir), except that a run folder which already holds its own store (a run
+    made with store = "out", or by an older version) keeps using it when resumed."""
+    own = RunFolder(out).prompt_store
+    return own if own.is_dir() else default_store_dir()
+
+
 def run_context(config: RunConfig, out: Path) -> RunContext:
     """What the run hands every backend factory besides its options."""
     return RunContext(
         detector=config.detector.backend,
         detector_options=dict(config.detector.options),
         prompt_store=RunFolder(out).prompt_store,
+        shared_store=shared_store(out),
         run_folder=Path(out),
         make_detector=make_detector,
     )

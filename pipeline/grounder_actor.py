@@ -94,6 +94,12 @@ def start_grounder_actor(run_name: str, spec: str, options: dict[str, Any], cont
     return handle
 
 
+def grounder_info(handle: Any) -> dict[str, Any]:
+    """What the grounder says about itself at the end of the run (for run.json: its store, the output
+    format a server's probe chose, warnings to print once)."""
+    return dict(ray.get(handle.describe.remote())["info"])
+
+
 def stop_grounder_actor(handle: Any) -> dict[str, int]:
     """Final usage counters, then the actor is closed and killed."""
     usage = ray.get(handle.usage.remote())
@@ -148,4 +154,4 @@ class RemoteGrounder(CachedGrounder):
         return ray.get(self.backend.handle.usage.remote())
 
 
-__all__ = ["METHODS", "RemoteGrounder", "actor_name", "start_grounder_actor", "stop_grounder_actor"]
+__all__ = ["METHODS", "RemoteGrounder", "actor_name", "grounder_info", "start_grounder_actor", "stop_grounder_actor"]

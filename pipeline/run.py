@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import fcntl
+import sys
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -199,14 +200,17 @@ def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
     if not (uses_grounder(run.config) and len(run.todo)):
         yield None
         return
-    from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
+    from pipeline.grounder_actor import RemoteGrounder, grounder_info, start_grounder_actor, stop_grounder_actor
 
     actor = start_grounder_actor(uuid.uuid4().hex[:12], run.config.grounding.backend,
                                  grounder_options(run.config), run_context(run.config, run.out))
     try:
         yield RemoteGrounder(actor)
     finally:
+        run.report.grounding = grounder_info(actor)
         run.report.grounding_usage = stop_grounder_actor(actor)
+        for line in run.report.grounding.get("warnings") or ():
+            print(f"warning: {line}", file=sys.stderr)
 
 
 def write_records(run: LabelRun, grounder: Grounder | None) -> None:

@@ -124,6 +124,7 @@ class RunReport:
     records_written: int = 0
     items_processed: int = 0
     grounding_usage: dict[str, Any] = field(default_factory=dict)
+    grounding: dict[str, Any] = field(default_factory=dict)  # the grounder's info: its store, output format
 
 
 def run_summary(report: RunReport) -> dict[str, Any]:
@@ -147,6 +148,7 @@ def run_summary(report: RunReport) -> dict[str, Any]:
         },
         "records": record_stats(report.out),
         "grounding_usage": report.grounding_usage,
+        "grounding": report.grounding,
         "backends": report.backends,
         "config": report.config,
         "versions": package_versions(),

@@ -21,7 +21,8 @@ DetectorFactory = Callable[..., Any]  # (spec, **options) -> a Detector (stages.
 class RunContext:
     detector: str = ""  # the run's [detector] spec
     detector_options: Mapping[str, Any] = field(default_factory=dict)  # the run's [detector] options
-    prompt_store: Path | None = None  # the run's default prompt store (OUT/prompt-store)
+    prompt_store: Path | None = None  # the run's own prompt store (OUT/prompt-store): [grounding] store = "out"
+    shared_store: Path | None = None  # the store used when [grounding] store is unset (None: prompt_store)
     run_folder: Path | None = None  # OUT
     make_detector: DetectorFactory | None = None  # builds a detector from a spec (the pipeline's registry)
 

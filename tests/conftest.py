@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -18,6 +21,13 @@ os.environ["HF_HUB_OFFLINE"] = "1"  # no model hub: tests build tiny models them
 os.environ["TRANSFORMERS_OFFLINE"] = "1"
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+# The user-level prompt store (cache/store.py:default_store_dir) is never the real ~/.cache in tests: the
+# session's fallback is a temp dir, and each test gets a store of its own (the fixture below), so one
+# test's answers never turn another test's requests into store hits.
+_SESSION_CACHE = tempfile.mkdtemp(prefix="oval-test-cache-")
+atexit.register(shutil.rmtree, _SESSION_CACHE, True)
+os.environ["XDG_CACHE_HOME"] = _SESSION_CACHE
+os.environ["OVAL_PROMPT_STORE"] = os.path.join(_SESSION_CACHE, "oval-prompt", "prompt-store")
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
@@ -32,3 +42,11 @@ def ray_local():
     import ray
 
     ray.shutdown()
+
+
+@pytest.fixture(autouse=True)
+def own_prompt_store(tmp_path_factory, monkeypatch):
+    """This test's user-level prompt store ($OVAL_PROMPT_STORE), empty at the start."""
+    path = tmp_path_factory.mktemp("user-cache") / "prompt-store"
+    monkeypatch.setenv("OVAL_PROMPT_STORE", str(path))
+    return path

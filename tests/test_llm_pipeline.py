@@ -68,7 +68,7 @@ def test_requests_are_the_distinct_prompts_and_a_rerun_sends_none(ray_local, ser
     expected = len(OBJECTS) * len(TASKS) + len(table)  # object prompts + part prompts (gt always segments)
     server.requests.clear()
     out = tmp_path / "out"
-    summary = label(manifest, out, config({"base_url": server.base_url}))
+    summary = label(manifest, out, config({"base_url": server.base_url, "store": "out"}))
     prompts = server.prompts()
     assert len(prompts) == len(set(prompts)) == expected  # 119 + 34, for 3,500 records
     assert summary["grounding_usage"]["requests"] == expected
@@ -96,7 +96,7 @@ def test_the_api_key_lands_in_no_file_under_out(ray_local, server, tmp_path, mon
     manifest = write_corpus(tmp_path / "data", 20, ["knife", "mug", "spoon"], ["cut", "grasp"])
     out = tmp_path / "out"
     server.requests.clear()
-    label(manifest, out, config({}))
+    label(manifest, out, config({"store": "out"}))
     assert server.headers[-1]["Authorization"] == f"Bearer {SECRET}"
     files = [p for p in out.rglob("*") if p.is_file()]
     assert any("prompt-store" in str(p) for p in files) and any(p.name == "run.json" for p in files)

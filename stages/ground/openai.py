@@ -52,7 +52,7 @@ DEFAULTS: dict[str, Any] = {
     "backoff_s": 0.5,
     "backoff_max_s": 30.0,
     "max_response_bytes": 256 * 1024,  # a larger response body is llm_error (never stored)
-    "store": None,  # a directory; "none" turns the store off; unset -> the run's OUT/prompt-store
+    "store": None,  # a directory; "out": OUT/prompt-store; "none": off; unset: the user-level shared store
 }
 _TYPES: dict[str, tuple[type, ...]] = {
     "temperature": (int, float),
@@ -112,6 +112,21 @@ def check_options(options: dict[str, Any]) -> dict[str, Any]:
     return {**DEFAULTS, **options}
 
 
+def store_dir(option: str | Path | None, context: RunContext) -> Path | None:
+    """The prompt store a grounder uses: `store = "none"` none; `"out"` the run's OUT/prompt-store; a
+    directory; unset, the run's shared store (the user-level one), else its OUT/prompt-store."""
+    if isinstance(option, str) and option.strip().lower() in ("", "none"):
+        return None
+    if isinstance(option, str) and option.strip().lower() == "out":
+        if context.prompt_store is None:
+            raise SpecError('[grounding] store = "out" needs a run folder (it means OUT/prompt-store)')
+        return Path(context.prompt_store)
+    if option is not None:
+        return Path(option).expanduser()
+    default = context.shared_store if context.shared_store is not None else context.prompt_store
+    return None if default is None else Path(default)
+
+
 class OpenAIGrounder:
     """The backend: prompt store, then the server. It keeps no answers in memory (its cache does)."""
 
@@ -129,8 +144,7 @@ class OpenAIGrounder:
             self.params["max_tokens"] = int(opts["max_tokens"])
         if opts["seed"] is not None:
             self.params["seed"] = int(opts["seed"])
-        store = opts["store"] if opts["store"] is not None else context.prompt_store
-        self.store_path: Path | None = None if store in (None, "", "none") else Path(store)
+        self.store_path: Path | None = store_dir(opts["store"], context)
         self._init_runtime()
 
     # -- lifecycle ------------------------------------------------------------------------------------

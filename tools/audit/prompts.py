@@ -15,12 +15,16 @@ STORE_DB = "cache.db"  # a directory is a store when it holds this file (cache/s
 
 
 def store_path(out_dir: Path, run_json: dict[str, Any] | None, explicit: Path | None) -> Path | None:
-    """The store to read: --store, else OUT/prompt-store, else the run config's grounding store option."""
+    """The store to read: --store, else OUT/prompt-store, else the store run.json says the run used (its
+    `grounding.store`: the user-level shared store by default), else the run config's store option."""
     if explicit is not None:
         if not (Path(explicit) / STORE_DB).is_file():
             raise ValueError(f"prompt store not found: {explicit} (no {STORE_DB})")
         return Path(explicit)
     candidates = [Path(out_dir) / STORE_DIR]
+    used = ((run_json or {}).get("grounding") or {}).get("store")
+    if isinstance(used, str) and used:
+        candidates.append(Path(used))
     opts = ((run_json or {}).get("config") or {}).get("grounding", {}).get("options") or {}
     if isinstance(opts, dict) and isinstance(opts.get("store"), str) and opts["store"] not in ("", "none"):
         candidates.append(Path(opts["store"]))

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from cache.store import PromptStore, StoreError, StoreReader
+from cache.store import DB_FILE, PromptStore, StoreError, StoreReader, default_store_dir
 from cache.table import TableExportError, table_toml
 
 cache_app = typer.Typer(
@@ -17,9 +17,11 @@ cache_app = typer.Typer(
     no_args_is_help=True,
 )
 
-StoreOpt = Annotated[Path, typer.Option(
-    "--store", "-s", envvar="OVAL_PROMPT_STORE",
-    help="The prompt-store directory (a run's OUT/prompt-store; passing OUT works too).",
+StoreOpt = Annotated[Path | None, typer.Option(
+    "--store", "-s",
+    help="The prompt-store directory [default: $OVAL_PROMPT_STORE, else the user-level store "
+         "~/.cache/oval-prompt/prompt-store]; passing a run's OUT means the store that run used.",
+    show_default=False,
 )]
 
 
@@ -36,17 +38,34 @@ def _reader(path: Path) -> StoreReader:
         raise _fail(exc) from None
 
 
-def _store_dir(path: Path, must_exist: bool = True) -> Path:
-    if (path / "prompt-store").is_dir():
+def _store_dir(path: Path | None, must_exist: bool = True) -> Path:
+    """--store: a store; a run's OUT (its OUT/prompt-store, else the store its run.json names); unset, the
+    user-level store (cache/store.py:default_store_dir)."""
+    if path is None:
+        path = default_store_dir()
+    elif (path / "prompt-store").is_dir():
         path = path / "prompt-store"
+    elif (path / "run.json").is_file() and not (path / DB_FILE).is_file():
+        path = _store_of_run(path) or path
     if must_exist and not path.is_dir():
         typer.echo(f"error: no prompt store at {path}", err=True)
         raise typer.Exit(2)
     return path
 
 
+def _store_of_run(out: Path) -> Path | None:
+    """The store a run's run.json says it used (`grounding.store`), if any."""
+    from storage.run_folder import load_run_json
+
+    try:
+        used = ((load_run_json(out) or {}).get("grounding") or {}).get("store")
+    except Exception:  # a damaged run.json: the path is taken as given, and fails as a store
+        return None
+    return Path(used) if isinstance(used, str) and used else None
+
+
 @cache_app.command("stats")
-def stats(store: StoreOpt, as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
+def stats(store: StoreOpt = None, as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
     """How many answers the store holds, by prompt kind and model, and their tokens."""
     try:
         st = _reader(store).stats()
@@ -65,7 +84,7 @@ def stats(store: StoreOpt, as_json: Annotated[bool, typer.Option("--json", help=
 
 
 @cache_app.command("export")
-def export(file: Annotated[Path, typer.Argument(help="JSONL file to write.")], store: StoreOpt) -> None:
+def export(file: Annotated[Path, typer.Argument(help="JSONL file to write.")], store: StoreOpt = None) -> None:
     """Write every entry as one JSON line (sorted by key)."""
     try:
         n = _reader(store).export_jsonl(file)
@@ -77,7 +96,7 @@ def export(file: Annotated[Path, typer.Argument(help="JSONL file to write.")], s
 @cache_app.command("import")
 def import_(
     file: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="JSONL from `oval cache export`.")],
-    store: StoreOpt,
+    store: StoreOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace entries the store has.")] = False,
     skip_bad: Annotated[bool, typer.Option(
         "--skip-bad", help="Import the good lines and report the bad ones (default: a bad line imports nothing).",
@@ -103,7 +122,9 @@ def import_(
 
 
 @cache_app.command("clear")
-def clear(store: StoreOpt, yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask.")] = False) -> None:
+def clear(
+    store: StoreOpt = None, yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask.")] = False
+) -> None:
     """Delete every entry."""
     path = _store_dir(store)
     if not yes and not typer.confirm(f"delete every entry in {path}?"):
@@ -118,7 +139,7 @@ def clear(store: StoreOpt, yes: Annotated[bool, typer.Option("--yes", "-y", help
 @cache_app.command("table")
 def table(
     output: Annotated[Path, typer.Option("--output", "-o", help="grounding.toml to write.")],
-    store: StoreOpt,
+    store: StoreOpt = None,
     model: Annotated[str | None, typer.Option("--model", help="Which model (when the store holds several).")] = None,
 ) -> None:
     """Write the store's decisions as a grounding table; replay it with `--grounding table:FILE`."""

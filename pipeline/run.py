@@ -26,6 +26,7 @@ from pipeline.config import RunConfig, redacted, with_absolute_paths
 from pipeline.progress import record_bar
 from pipeline.records import finalize
 from pipeline.summary import RunReport, run_summary
+from schemas.status import Status
 from stages.base import Resources
 from stages.ground.base import Grounder
 from storage.errors import RunError, SpecError
@@ -33,8 +34,10 @@ from storage.run_folder import (
     LOCK_FILE,
     RunFolder,
     backends_on_disk,
+    drop_records,
     load_run_json,
     quarantine_bad_shards,
+    records_to_retry,
     write_run_json,
     write_shard,
     written_keys,
@@ -75,6 +78,26 @@ def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
     table = items.take(pa.array(keep, pa.int64()))
     idx = table.schema.get_field_index("tasks")
     return table.set_column(idx, "tasks", pa.array(tasks, type=table.schema.field("tasks").type))
+
+
+def check_retry(retry: frozenset[str] | set[str], resume: bool) -> frozenset[str]:
+    """--retry's statuses: known ones (never pending or ok), and only with --resume."""
+    retry = frozenset(str(s).strip() for s in retry)
+    if not retry:
+        return retry
+    if not resume:
+        raise RunError("--retry relabels records of a run in OUT: pass --resume too")
+    allowed = [s.value for s in Status if s not in (Status.PENDING, Status.OK)]
+    unknown = sorted(retry - set(allowed))
+    if unknown:
+        raise RunError(f"--retry: unknown status {unknown[0]!r}; statuses to retry: {', '.join(allowed)}")
+    return retry
+
+
+def manifest_keys(items: pa.Table) -> set[tuple[str, str]]:
+    """(item_id, task) of every manifest row's tasks: the records this run would make."""
+    return {(i, t) for i, tasks in zip(items.column("item_id").to_pylist(), items.column("tasks").to_pylist(),
+                                       strict=True) for t in tasks}
 
 
 def check_out_dir(out: Path, resume: bool) -> None:
@@ -133,10 +156,15 @@ def label(
     config: RunConfig,
     resume: bool = False,
     progress: bool | None = None,
+    retry: frozenset[str] | set[str] = frozenset(),
 ) -> dict[str, Any]:
-    """Label every (item, task) of the manifest that has no record in OUT yet. Returns the summary."""
+    """Label every (item, task) of the manifest that has no record in OUT yet. Returns the summary.
+
+    `retry` (with `resume`): statuses whose records are labelled again (e.g. {"llm_error"} after an outage);
+    their old records are removed from the shards first (storage/run_folder.py:drop_records)."""
     out = Path(out).resolve()
     config = with_absolute_paths(copy.deepcopy(config))
+    retry = check_retry(retry, resume)
     check_out_dir(out, resume)
     items = read_manifest(manifest_path)
     if config.run.limit:
@@ -147,6 +175,8 @@ def label(
         if resume:
             quarantine_bad_shards(out)  # under the lock: no other run is writing these shards
             check_same_backends(out, config)
+            if retry:
+                drop_records(out, records_to_retry(out, retry, manifest_keys(items)))
         run = LabelRun(
             out=out,
             config=config,

@@ -9,6 +9,11 @@
       quarantine/                      shards `--resume` found unreadable, moved aside (their items relabelled)
 
 Every reader of a run (pipeline resume, score, audit, export) goes through this module.
+
+A shard is only ever written whole (a temp file renamed into place) and, by `--resume --retry STATUSES`,
+rewritten whole: the records to label again are removed from their shards (each replaced atomically by
+its other rows) before the run makes them anew, so a key never has two records and no reader needs to
+resolve one (`drop_records`).
 """
 
 from __future__ import annotations
@@ -258,6 +263,43 @@ def written_keys(out: str | Path) -> set[tuple[str, str]]:
     """(item_id, task) of every record on disk (empty for a new run)."""
     table = read_records(out, list(KEY_COLUMNS), must_exist=False)
     return set(zip(table.column("item_id").to_pylist(), table.column("task").to_pylist(), strict=True))
+
+
+def records_to_retry(out: str | Path, statuses: set[str] | frozenset[str],
+                     relabelled: set[tuple[str, str]] | None = None) -> set[tuple[str, str]]:
+    """(item_id, task) of the records on disk whose status is one of `statuses` (and, with `relabelled`,
+    among those keys: a record the run will not make again is never dropped)."""
+    table = read_records(out, [*KEY_COLUMNS, "status"], must_exist=False)
+    keys = set()
+    for item_id, task, status in zip(*(table.column(c).to_pylist() for c in (*KEY_COLUMNS, "status")), strict=True):
+        if status in statuses and (relabelled is None or (item_id, task) in relabelled):
+            keys.add((item_id, task))
+    return keys
+
+
+def drop_records(out: str | Path, keys: set[tuple[str, str]]) -> int:
+    """Remove the records with these (item_id, task) keys from the shards, before they are labelled again
+    (`oval label --resume --retry STATUSES`). Each shard that holds one is replaced, atomically (a temp file
+    renamed over it), by its other rows, or deleted when none is left; the others are untouched. A kill at
+    any moment leaves every shard whole, old or new, and never a record twice: a key already dropped is
+    simply missing, so the next resume labels it. Returns the number of records dropped."""
+    if not keys:
+        return 0
+    dropped = 0
+    for path in RunFolder(out).shard_paths():
+        ids = _read_shard(path, list(KEY_COLUMNS), KEY_COLUMNS)
+        hit = [(i, t) in keys for i, t in zip(ids.column("item_id").to_pylist(), ids.column("task").to_pylist(),
+                                              strict=True)]
+        if not any(hit):
+            continue
+        table = _read_shard(path, None, KEY_COLUMNS)
+        kept = table.filter(pa.array([not h for h in hit], pa.bool_()))
+        if kept.num_rows:
+            atomic_write(path, lambda fh, kept=kept: pq.write_table(kept, fh))
+        else:
+            path.unlink()
+        dropped += table.num_rows - kept.num_rows
+    return dropped
 
 
 def load_run_json(out: str | Path) -> dict[str, Any] | None:

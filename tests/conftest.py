@@ -21,6 +21,10 @@ os.environ["HF_HUB_OFFLINE"] = "1"  # no model hub: tests build tiny models them
 os.environ["TRANSFORMERS_OFFLINE"] = "1"
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+# Loopback servers are never reached through a proxy a developer's environment may name (the LLM client
+# trusts HTTPS_PROXY / HTTP_PROXY / NO_PROXY as the openai SDK does).
+for _name in ("NO_PROXY", "no_proxy"):
+    os.environ[_name] = ",".join(p for p in ("127.0.0.1", "localhost", os.environ.get(_name, "")) if p)
 # The user-level prompt store (cache/store.py:default_store_dir) is never the real ~/.cache in tests: the
 # session's fallback is a temp dir, and each test gets a store of its own (the fixture below), so one
 # test's answers never turn another test's requests into store hits.

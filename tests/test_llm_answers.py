@@ -102,7 +102,7 @@ def test_llm_raw_in_records_is_capped_and_marked(server, tmp_path):
 def test_an_answer_echoing_the_key_is_scrubbed_everywhere(server, tmp_path, monkeypatch):
     monkeypatch.setenv("OPENAI_API_KEY", SECRET)
     out = tmp_path / "OUT"
-    g = GROUNDERS.create("openai:test-model", base_url=server.base_url, default_store=str(out / "prompt-store"),
+    g = GROUNDERS.create("openai:test-model", base_url=server.base_url, store=str(out / "prompt-store"),
                          backoff_s=0.01)
     server.push(chat(f"Part: blade\nReason: you sent {SECRET} from {server.base_url}"))
     choice = g.choose_part("cut", "knife")

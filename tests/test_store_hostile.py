@@ -128,7 +128,7 @@ def test_a_pickle_row_written_while_the_grounder_runs_is_llm_error_not_code(tmp_
     with LLMServer(PaperBrain({("knife", "cut"): ["blade"]})) as srv:
         g = GROUNDERS.create("openai:m", base_url=srv.base_url, store=str(tmp_path / "store"))
         g.setup()  # a clean store: opened
-        probe: OpenAIGrounder = GROUNDERS.create("openai:m", base_url=srv.base_url, store="none")
+        probe: OpenAIGrounder = GROUNDERS.create("openai:m", base_url=srv.base_url, store="none").backend
         request = probe._request("part", prompts.part_prompt("cut", "knife"))
         c = plain_cache(tmp_path / "store")
         c.set(request_key(request), Payload(marker))  # planted after setup

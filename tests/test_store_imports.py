@@ -109,7 +109,7 @@ def test_a_malformed_entry_in_the_store_is_llm_error_for_that_record(tmp_path, f
     with LLMServer(PaperBrain({("knife", "cut"): ["blade"]})) as srv:
         g = GROUNDERS.create("openai:test-model", base_url=srv.base_url, store=store)
         g.setup()
-        assert request_key(g._request("part", prompts.part_prompt("cut", "knife"))) == e["key"]
+        assert request_key(g.backend._request("part", prompts.part_prompt("cut", "knife"))) == e["key"]
         with pytest.raises(GroundingError) as info:
             g.choose_part("cut", "knife")
         assert info.value.status == Status.LLM_ERROR and "parsed" in str(info.value)

@@ -52,6 +52,9 @@ def label_command(
     mode: Annotated[str | None, typer.Option(help="Grounding mode: full | no_reprompt | vlm_only.")] = None,
     max_reprompts: Annotated[int | None, typer.Option(help="Re-prompt rounds when a part gives no mask.")] = None,
     grasp: Annotated[str | None, typer.Option(help="Grasp planner: antipodal | none.")] = None,
+    retry: Annotated[str | None, typer.Option(
+        help="With --resume: label again the records of these statuses, comma-separated (e.g. llm_error after "
+             "an outage); their old records are removed from OUT's shards.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     strict: Annotated[
         bool, typer.Option("--strict", help="Exit 1 when any record is not ok (no_object, no_grasp, ... too).")
@@ -76,6 +79,8 @@ def label_command(
 
       oval label umd.parquet -o out/ --resume
 
+      oval label umd.parquet -o out/ --resume --retry llm_error
+
       oval label umd.parquet -o out/ --strict
     """
     flags = dict(
@@ -89,6 +94,9 @@ def label_command(
 
             base = load_preset(preset)
         cfg = load_config(config, _overrides(**flags), base=base)
-        summary = label(manifest, out, cfg, resume=resume, progress=progress)
+        statuses = frozenset(filter(None, (s.strip() for s in (retry or "").split(","))))
+        if retry is not None and not statuses:
+            raise RunError("--retry needs statuses, e.g. --retry llm_error,error")
+        summary = label(manifest, out, cfg, resume=resume, progress=progress, retry=statuses)
     typer.echo(format_summary(summary))
     raise typer.Exit(exit_code(summary["records"], strict=strict))

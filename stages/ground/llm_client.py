@@ -1,5 +1,8 @@
 """A small chat-completions client (OpenAI, vLLM, Ollama, llama.cpp server) on httpx.
 
+Proxies come from the environment as in the openai SDK (httpx `trust_env`: HTTPS_PROXY, HTTP_PROXY,
+ALL_PROXY, NO_PROXY), unless `trust_env=False`. Every request says `User-Agent: oval-prompt/<version>`.
+
 Retries connection errors, timeouts, 408, 409, 429 and >= 500, and 200 answers whose body is not a
 chat completion. The wait honours `retry-after-ms` / `Retry-After` when the server sends one, else it is
 exponential backoff with jitter. Besides `max_retries` per request, a retry budget caps the retries of
@@ -29,7 +32,22 @@ RETRY_STATUS = frozenset({408, 409, 429})
 
 
 class LLMError(Exception):
-    """The server could not give an answer (past the retries, or a non-retryable HTTP status)."""
+    """The server could not give an answer (past the retries, or a non-retryable HTTP status: `status`)."""
+
+    def __init__(self, message: str, status: int | None = None):
+        super().__init__(message)
+        self.status = status
+
+
+def user_agent() -> str:
+    """`oval-prompt/<version>`: servers and proxies can tell oval's requests apart in their logs."""
+    from importlib import metadata
+
+    try:
+        version = metadata.version("oval-prompt")
+    except metadata.PackageNotFoundError:
+        version = "0+unknown"
+    return f"oval-prompt/{version}"
 
 
 @dataclass
@@ -102,6 +120,7 @@ class ChatClient:
         backoff_max_s: float = 30.0,
         max_retry_after_s: float = 120.0,
         max_response_bytes: int = 256 * 1024,
+        trust_env: bool = True,
         transport: httpx.BaseTransport | None = None,
         sleep: Callable[[float], None] = time.sleep,
         rng: Callable[[], float] = random.random,
@@ -120,7 +139,7 @@ class ChatClient:
             raise SpecError("[grounding] the API key contains whitespace; check the environment variable that holds it")
         # Scrub the key and URL from every message, also in their escaped (repr) forms.
         self._secrets = [s for v in (api_key, base_url.rstrip("/")) if v for s in {v, repr(v)[1:-1]}]
-        headers = {"Content-Type": "application/json"}
+        headers = {"Content-Type": "application/json", "User-Agent": user_agent()}
         if api_key:
             headers["Authorization"] = f"Bearer {api_key}"
         self._http = httpx.Client(
@@ -128,7 +147,8 @@ class ChatClient:
             timeout=httpx.Timeout(timeout_s, connect=min(connect_timeout_s, timeout_s)),
             limits=httpx.Limits(max_connections=max_concurrency, max_keepalive_connections=max_concurrency),
             transport=transport,
-            trust_env=False,
+            # As the openai SDK: HTTPS_PROXY / HTTP_PROXY / ALL_PROXY / NO_PROXY (and SSL_CERT_FILE) apply.
+            trust_env=trust_env,
         )
         self._slots = threading.BoundedSemaphore(max_concurrency)
         self.max_retries = max_retries
@@ -210,7 +230,7 @@ class ChatClient:
         if status in RETRY_STATUS or status >= 500:
             raise _Retryable(f"HTTP {status}: {text[:200]}", retry_after_s(resp.headers))
         if status >= 400:
-            raise LLMError(f"HTTP {status} (not retried): {self._scrub(text[:300])}")
+            raise LLMError(f"HTTP {status} (not retried): {self._scrub(text[:300])}", status=status)
         return self._parse(data)
 
     def _read_body(self, resp: httpx.Response, deadline: float) -> bytes:

@@ -40,10 +40,12 @@ DEFAULT_BASE_URL = "https://api.openai.com/v1"
 DEFAULTS: dict[str, Any] = {
     "base_url": None,  # else $OPENAI_BASE_URL, else OpenAI
     "api_key_env": "OPENAI_API_KEY",  # the *name* of the variable; the key itself never enters a config
-    "temperature": 0.0,
+    "temperature": 0.0,  # "omit": not sent (for models that refuse it, e.g. OpenAI's reasoning models)
     "max_tokens": 256,
+    "max_completion_tokens": 0,  # > 0: sent instead of max_tokens (OpenAI's reasoning models reject max_tokens)
     "seed": None,
-    "structured_output": False,
+    "structured_output": False,  # true | false | "auto" (JSON schema, else text when the server rejects it)
+    "trust_env": True,  # proxies from HTTPS_PROXY / HTTP_PROXY / NO_PROXY, as the openai SDK
     "timeout_s": 60.0,
     "connect_timeout_s": 10.0,
     "max_concurrency": 8,
@@ -55,10 +57,12 @@ DEFAULTS: dict[str, Any] = {
     "store": None,  # a directory; "out": OUT/prompt-store; "none": off; unset: the user-level shared store
 }
 _TYPES: dict[str, tuple[type, ...]] = {
-    "temperature": (int, float),
+    "temperature": (int, float, str),
     "max_tokens": (int,),
+    "max_completion_tokens": (int,),
     "seed": (int, type(None)),
-    "structured_output": (bool,),
+    "structured_output": (bool, str),
+    "trust_env": (bool,),
     "timeout_s": (int, float),
     "connect_timeout_s": (int, float),
     "max_concurrency": (int,),
@@ -73,10 +77,14 @@ _TYPES: dict[str, tuple[type, ...]] = {
 }
 
 
+# The words a key takes besides its type's values.
+_WORDS: dict[str, tuple[str, ...]] = {"temperature": ("omit",), "structured_output": ("auto",)}
+
 # Closed ranges of the numeric options (a nan or inf is never in one).
 _RANGES: dict[str, tuple[float, float]] = {
     "temperature": (0.0, 2.0),
     "max_tokens": (0, 1_000_000),  # 0: not sent
+    "max_completion_tokens": (0, 1_000_000),  # 0: not sent
     "seed": (-(2**63), 2**63 - 1),
     "timeout_s": (0.001, 86_400.0),
     "connect_timeout_s": (0.001, 3_600.0),
@@ -99,6 +107,11 @@ def check_options(options: dict[str, Any]) -> dict[str, Any]:
         types = _TYPES[key]
         if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
             raise SpecError(f"[grounding] {key} = {value!r} has the wrong type")
+        if key in _WORDS and isinstance(value, str):
+            if value not in _WORDS[key]:
+                raise SpecError(f"[grounding] {key} = {value!r}: the only word it takes is "
+                                f"{' or '.join(repr(w) for w in _WORDS[key])}")
+            continue
         bounds = _RANGES.get(key)
         if bounds is not None and value is not None:
             lo, hi = bounds
@@ -138,9 +151,13 @@ class OpenAIGrounder:
         self.spec = f"openai:{model}"
         self.source = self.spec
         self.opts = opts
-        self.structured = bool(opts["structured_output"])
-        self.params: dict[str, Any] = {"temperature": float(opts["temperature"])}
-        if int(opts["max_tokens"]) > 0:  # 0: not sent (for servers that reject the field)
+        self.structured_option: bool | str = opts["structured_output"]
+        self.params: dict[str, Any] = {}
+        if opts["temperature"] != "omit":
+            self.params["temperature"] = float(opts["temperature"])
+        if int(opts["max_completion_tokens"]) > 0:  # instead of max_tokens, never both
+            self.params["max_completion_tokens"] = int(opts["max_completion_tokens"])
+        elif int(opts["max_tokens"]) > 0:  # 0: not sent (for servers that reject the field)
             self.params["max_tokens"] = int(opts["max_tokens"])
         if opts["seed"] is not None:
             self.params["seed"] = int(opts["seed"])
@@ -153,10 +170,26 @@ class OpenAIGrounder:
         self._client: ChatClient | None = None
         self._store: PromptStore | None = None
         self._lock = threading.Lock()
+        self._probe_lock = threading.Lock()
         self._counts = {"store_hits": 0, "followups": 0, "unparsed": 0, "llm_errors": 0}
+        # structured_output = "auto": None until the first request sent decides it ("json" or "text").
+        self._format: str | None = None
+        self.warnings: list[str] = []
+
+    _RUNTIME = ("_client", "_store", "_lock", "_probe_lock", "_counts", "_format", "warnings")
 
     def __getstate__(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k not in ("_client", "_store", "_lock", "_counts")}
+        return {k: v for k, v in self.__dict__.items() if k not in self._RUNTIME}
+
+    @property
+    def structured(self) -> bool:
+        """Whether requests carry the JSON schema now (with "auto": until a server rejects it)."""
+        if self.structured_option == "auto":
+            return self._format != "text"
+        return bool(self.structured_option)
+
+    def _probing(self) -> bool:
+        return self.structured_option == "auto" and self._format is None
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
@@ -185,6 +218,7 @@ class OpenAIGrounder:
                 backoff_s=float(self.opts["backoff_s"]),
                 backoff_max_s=float(self.opts["backoff_max_s"]),
                 max_response_bytes=int(self.opts["max_response_bytes"]),
+                trust_env=bool(self.opts["trust_env"]),
             )
 
     def close(self) -> None:
@@ -235,9 +269,12 @@ class OpenAIGrounder:
             "spec": self.spec,
             "model": self.model,
             "params": dict(self.params),
-            "structured_output": self.structured,
+            "structured_output": self.structured_option,
+            # the format requests used: "json" | "text"; with "auto", "undecided" until a request was sent
+            "output_format": "undecided" if self._probing() else ("json" if self.structured else "text"),
             "template_version": prompts.TEMPLATE_VERSION,
             "store": str(self.store_path) if self.store_path else None,
+            "warnings": list(self.warnings),
         }
 
     def usage(self) -> dict[str, int]:
@@ -263,9 +300,18 @@ class OpenAIGrounder:
         kind, question, prompt, parse_fn = self._question(method, args)
         if self._client is None:
             self.setup()
-        request = self._request(kind, prompt)
-        key = request_key(request)
-        return self._resolve(kind, key, request, question, parse_fn)
+        while True:
+            request = self._request(kind, prompt)
+            key = request_key(request)
+            try:
+                if self._probing():  # "auto": the first request sent decides; the others wait for it
+                    with self._probe_lock:
+                        if self._probing():
+                            return self._resolve(kind, key, request, question, parse_fn)
+                    continue  # decided meanwhile: this question's key may have changed
+                return self._resolve(kind, key, request, question, parse_fn)
+            except _FormatRejected:
+                continue  # now in the text format: its key, the store, then the server
 
     def _resolve(self, kind: Kind, key: str, request: dict[str, Any], question: dict[str, Any],
                  parse_fn: Any) -> tuple[Answer, str]:
@@ -286,8 +332,9 @@ class OpenAIGrounder:
             ans = _fit(parse_fn(text))
         except ParseError as exc1:
             self._count("followups")
+            as_json = request["response_format"] is not None
             messages = [*request["messages"], {"role": "assistant", "content": first.text},
-                        {"role": "user", "content": prompts.corrective_prompt(kind, self.structured)}]
+                        {"role": "user", "content": prompts.corrective_prompt(kind, as_json)}]
             second = self._complete(kind, self._body(messages, request["response_format"]), raw=first.text)
             usage = {k: usage.get(k, 0) + second.usage.get(k, 0) for k in set(usage) | set(second.usage)}
             text, followup = second.text, True
@@ -316,6 +363,12 @@ class OpenAIGrounder:
         try:
             result = self._client.complete(body)
         except LLMError as exc:
+            if exc.status == 400 and "response_format" in body and self._probing():
+                self._format = "text"
+                self.warnings.append(
+                    f'the server rejected response_format ({exc}): structured_output = "auto" uses the text '
+                    "format for this run")
+                raise _FormatRejected() from None
             self._count("llm_errors")
             raise GroundingError(f"{kind} prompt: LLM server failed: {exc}", status=Status.LLM_ERROR,
                                  raw=raw) from None
@@ -323,7 +376,13 @@ class OpenAIGrounder:
             self._count("llm_errors")
             raise GroundingError(f"{kind} prompt: the answer is over {MAX_ANSWER_BYTES // 1024} KiB (not stored)",
                                  status=Status.LLM_ERROR, raw=result.text)
+        if "response_format" in body and self._probing():
+            self._format = "json"  # the server took the schema
         return result
+
+
+class _FormatRejected(Exception):
+    """structured_output = "auto": the server refused response_format; the question is asked as text."""
 
 
 def _fit(ans: Answer) -> Answer:

@@ -77,6 +77,10 @@ def stats(store: StoreOpt = None, as_json: Annotated[bool, typer.Option("--json"
     kinds = ", ".join(f"{k} {v}" for k, v in st["by_kind"].items())
     models = ", ".join(f"{m} {n}" for m, n in sorted(st["models"].items())) or "-"
     typer.echo(f"entries: {st['entries']} ({kinds})")
+    modality = st["by_modality"]
+    typer.echo(f"prompts: text {modality['text']}, vision {modality['vision']}"
+               + (" (vision prompts are keyed by the object crop: one per image, not per vocabulary)"
+                  if modality["vision"] else ""))
     typer.echo(f"models: {models}")
     typer.echo(f"tokens: prompt {st['prompt_tokens']}, completion {st['completion_tokens']}")
     typer.echo(f"answers that needed a follow-up: {st['followups']}")

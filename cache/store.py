@@ -1,7 +1,8 @@
 """The prompt store: accepted LLM answers on disk (diskcache/SQLite), keyed by what was asked.
 
 key = sha256 of the canonical JSON of {model, messages, params (sampling), response_format,
-template_version}. Nothing else enters the key: no API key, no base URL, no time. Only answers that
+template_version}, and for a vision question `image` (the crop's sha256, mime and size; never its pixels).
+Nothing else enters the key: no API key, no base URL, no time. Only answers that
 parsed are stored (the grounder calls `put` after parsing), so a rerun replays them and never a failure.
 
 An entry is a JSON object (stored as text, so that export/import and other languages can read it):
@@ -80,22 +81,37 @@ def canonical_json(obj: Any) -> str:
 
 def request_key(request: dict[str, Any]) -> str:
     """The digest of the keyed fields of a request (extra fields are an error, so nothing leaks in)."""
-    extra = set(request) - set(REQUEST_KEYS)
+    extra = set(request) - set(REQUEST_KEYS) - {"image"}
     if extra:
         raise StoreError(f"request has fields that must not be keyed: {sorted(extra)}")
     keyed = {k: request.get(k) for k in REQUEST_KEYS}
+    if request.get("image") is not None:  # a vision question: the crop's digest and size (text keys unchanged)
+        keyed["image"] = request["image"]
     return hashlib.sha256(canonical_json(keyed).encode()).hexdigest()
 
 
 def make_request(model: str, messages: list[dict[str, str]], params: dict[str, Any],
-                 response_format: dict[str, Any] | None, template_version: str) -> dict[str, Any]:
-    return {
+                 response_format: dict[str, Any] | None, template_version: str,
+                 image: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The keyed fields of a request; `image` (a vision question's crop: digest, mime, size) only when set."""
+    request = {
         "model": model,
         "messages": messages,
         "params": params,
         "response_format": response_format,
         "template_version": template_version,
     }
+    if image is not None:
+        request["image"] = image
+    return request
+
+
+def prompt_modality(request: dict[str, Any]) -> str:
+    """"vision" for a question sent with an image, else "text"."""
+    return "vision" if request.get("image") is not None else "text"
+
+
+_IMAGE_FIELDS = {"sha256": str, "mime": str, "width": int, "height": int, "bytes": int}
 
 
 def _text(where: str, field: str, value: Any, max_chars: int = MAX_TEXT_CHARS, max_bytes: int | None = None) -> str:
@@ -156,6 +172,17 @@ def _check_request(request: Any, where: str) -> None:
     if request.get("response_format") is not None and not isinstance(request["response_format"], dict):
         raise StoreError(f"{where}: request.response_format is not an object")
     _text(where, "request.template_version", request.get("template_version"), MAX_NAME_CHARS)
+    image = request.get("image")
+    if image is not None:
+        if not isinstance(image, dict) or set(image) != set(_IMAGE_FIELDS) or not all(
+            isinstance(image[k], t) and not isinstance(image[k], bool) for k, t in _IMAGE_FIELDS.items()
+        ):
+            raise StoreError(f"{where}: request.image is not {{{', '.join(_IMAGE_FIELDS)}}}")
+        if len(image["sha256"]) != 64 or any(c not in "0123456789abcdef" for c in image["sha256"]):
+            raise StoreError(f"{where}: request.image.sha256 is not a sha256 hex digest")
+        _text(where, "request.image.mime", image["mime"], 40)
+        for k in ("width", "height", "bytes"):
+            _number(where, f"request.image.{k}", image[k])
 
 
 def _check_question(kind: str, question: Any, where: str) -> None:
@@ -391,10 +418,12 @@ class _Entries:
 
     def stats(self) -> dict[str, Any]:
         kinds = dict.fromkeys(KINDS, 0)
+        modality = {"text": 0, "vision": 0}  # vision prompts are one per object crop, not per vocabulary
         prompt = completion = followups = 0
         models: dict[str, int] = {}
         for e in self.entries():
             kinds[e["kind"]] += 1
+            modality[prompt_modality(e["request"])] += 1
             usage = e.get("usage") or {}
             prompt += int(usage.get("prompt_tokens", 0))
             completion += int(usage.get("completion_tokens", 0))
@@ -404,6 +433,7 @@ class _Entries:
         return {
             "entries": sum(kinds.values()),
             "by_kind": kinds,
+            "by_modality": modality,
             "models": models,
             "prompt_tokens": prompt,
             "completion_tokens": completion,

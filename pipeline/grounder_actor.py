@@ -133,7 +133,9 @@ class ActorClient:
     def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
         return self._call("choose_objects", task, list(objects))
 
-    def choose_part(self, task: str, object_name: str) -> PartChoice:
+    def choose_part(self, task: str, object_name: str, crop: Any = None) -> PartChoice:
+        if crop is not None:  # a vision grounder's question carries the object's crop
+            return self._call("choose_part", task, object_name, crop)
         return self._call("choose_part", task, object_name)
 
     def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:

@@ -108,7 +108,11 @@ class CachedGrounder:
         return copy_choice(self._answer("choose_objects", (task, list(objects)), ("choose_objects", task,
                                                                                    tuple(objects))))
 
-    def choose_part(self, task: str, object_name: str) -> PartChoice:
+    def choose_part(self, task: str, object_name: str, crop: Any = None) -> PartChoice:
+        """`crop` (stages/ground/vision.py:ImageCrop) only for a vision grounder; it is part of the question."""
+        if crop is not None:
+            return copy_choice(self._answer("choose_part", (task, object_name, crop),
+                                            ("choose_part", task, object_name, crop)))
         return copy_choice(self._answer("choose_part", (task, object_name), ("choose_part", task, object_name)))
 
     def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:

@@ -32,6 +32,7 @@ from stages.ground.base import GROUNDERS, GroundingError, ObjectChoice, PartChoi
 from stages.ground.cached import CachedGrounder
 from stages.ground.llm_client import ChatClient, LLMError
 from stages.ground.prompts import Answer, Kind, ParseError
+from stages.ground.vision import ImageCrop
 from storage.errors import SpecError
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
@@ -46,6 +47,8 @@ DEFAULTS: dict[str, Any] = {
     "seed": None,
     "structured_output": False,  # true | false | "auto" (JSON schema, else text when the server rejects it)
     "trust_env": True,  # proxies from HTTPS_PROXY / HTTP_PROXY / NO_PROXY, as the openai SDK
+    "vision": False,  # the part prompt goes with the object's crop (a vision model; keyed per crop)
+    "vision_max_side": 448,  # the crop's longest side, in pixels
     "timeout_s": 60.0,
     "connect_timeout_s": 10.0,
     "max_concurrency": 8,
@@ -63,6 +66,8 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "seed": (int, type(None)),
     "structured_output": (bool, str),
     "trust_env": (bool,),
+    "vision": (bool,),
+    "vision_max_side": (int,),
     "timeout_s": (int, float),
     "connect_timeout_s": (int, float),
     "max_concurrency": (int,),
@@ -85,6 +90,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "temperature": (0.0, 2.0),
     "max_tokens": (0, 1_000_000),  # 0: not sent
     "max_completion_tokens": (0, 1_000_000),  # 0: not sent
+    "vision_max_side": (16, 4096),
     "seed": (-(2**63), 2**63 - 1),
     "timeout_s": (0.001, 86_400.0),
     "connect_timeout_s": (0.001, 3_600.0),
@@ -151,6 +157,7 @@ class OpenAIGrounder:
         self.spec = f"openai:{model}"
         self.source = self.spec
         self.opts = opts
+        self.vision = bool(opts["vision"])
         self.structured_option: bool | str = opts["structured_output"]
         self.params: dict[str, Any] = {}
         if opts["temperature"] != "omit":
@@ -171,12 +178,16 @@ class OpenAIGrounder:
         self._store: PromptStore | None = None
         self._lock = threading.Lock()
         self._probe_lock = threading.Lock()
+        self._vision_lock = threading.Lock()
         self._counts = {"store_hits": 0, "followups": 0, "unparsed": 0, "llm_errors": 0}
         # structured_output = "auto": None until the first request sent decides it ("json" or "text").
         self._format: str | None = None
         self.warnings: list[str] = []
+        self._vision_ok = False  # a request with an image has been answered
+        self._vision_refused: str | None = None  # why the server refused the first request with an image
 
-    _RUNTIME = ("_client", "_store", "_lock", "_probe_lock", "_counts", "_format", "warnings")
+    _RUNTIME = ("_client", "_store", "_lock", "_probe_lock", "_vision_lock", "_counts", "_format", "warnings",
+                "_vision_ok", "_vision_refused")
 
     def __getstate__(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if k not in self._RUNTIME}
@@ -238,7 +249,7 @@ class OpenAIGrounder:
             return ("objects", {"task": task, "objects": names}, prompts.object_prompt(task, names),
                     lambda text: prompts.parse_objects(text, names))
         if method == "choose_part":
-            task, object_name = args
+            task, object_name = args[:2]
             return ("part", {"task": task, "object": object_name}, prompts.part_prompt(task, object_name),
                     lambda text: prompts.parse_parts(text, object_name, "part"))
         task, object_name, tried = args
@@ -250,14 +261,17 @@ class OpenAIGrounder:
     def canonical_key(self, method: str, args: tuple) -> str:
         """The prompt's store key: the same question with its names in another order has the same one."""
         kind, _, prompt, _ = self._question(method, args)
-        return request_key(self._request(kind, prompt))
+        return request_key(self._request(kind, prompt, _crop(method, args)))
 
     def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
         ans, key = self._ask("choose_objects", (task, objects))
         return ObjectChoice(list(ans.names), ans.reason, [key])
 
-    def choose_part(self, task: str, object_name: str) -> PartChoice:
-        ans, key = self._ask("choose_part", (task, object_name))
+    def choose_part(self, task: str, object_name: str, crop: ImageCrop | None = None) -> PartChoice:
+        """With `vision = true` the stages pass the object's crop (stages/ground/vision.py); else none."""
+        if crop is not None and not self.vision:
+            raise SpecError("openai grounding: an image was passed but [grounding] vision is off")
+        ans, key = self._ask("choose_part", (task, object_name) if crop is None else (task, object_name, crop))
         return PartChoice(list(ans.names), ans.reason, [key])
 
     def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:
@@ -275,6 +289,8 @@ class OpenAIGrounder:
             "template_version": prompts.TEMPLATE_VERSION,
             "store": str(self.store_path) if self.store_path else None,
             "warnings": list(self.warnings),
+            # the stages send the part prompt with the object's crop of this longest side (None: text only)
+            "vision_max_side": int(self.opts["vision_max_side"]) if self.vision else None,
         }
 
     def usage(self) -> dict[str, int]:
@@ -292,29 +308,34 @@ class OpenAIGrounder:
         with self._lock:
             self._counts[name] += 1
 
-    def _request(self, kind: Kind, prompt: str) -> dict[str, Any]:
+    def _request(self, kind: Kind, prompt: str, crop: ImageCrop | None = None) -> dict[str, Any]:
         rf = prompts.response_format(kind) if self.structured else None
-        return make_request(self.model, prompts.messages_for(prompt), self.params, rf, prompts.TEMPLATE_VERSION)
+        return make_request(self.model, prompts.messages_for(prompt), self.params, rf, prompts.TEMPLATE_VERSION,
+                            image=None if crop is None else crop.meta())
 
     def _ask(self, method: str, args: tuple) -> tuple[Answer, str]:
         kind, question, prompt, parse_fn = self._question(method, args)
+        crop = _crop(method, args)
         if self._client is None:
             self.setup()
         while True:
-            request = self._request(kind, prompt)
+            request = self._request(kind, prompt, crop)
             key = request_key(request)
             try:
+                if crop is not None and not self._vision_ok:  # the first image sent decides (refused or not)
+                    with self._vision_lock:
+                        return self._resolve(kind, key, request, question, parse_fn, crop)
                 if self._probing():  # "auto": the first request sent decides; the others wait for it
                     with self._probe_lock:
                         if self._probing():
-                            return self._resolve(kind, key, request, question, parse_fn)
+                            return self._resolve(kind, key, request, question, parse_fn, crop)
                     continue  # decided meanwhile: this question's key may have changed
-                return self._resolve(kind, key, request, question, parse_fn)
+                return self._resolve(kind, key, request, question, parse_fn, crop)
             except _FormatRejected:
                 continue  # now in the text format: its key, the store, then the server
 
     def _resolve(self, kind: Kind, key: str, request: dict[str, Any], question: dict[str, Any],
-                 parse_fn: Any) -> tuple[Answer, str]:
+                 parse_fn: Any, crop: ImageCrop | None = None) -> tuple[Answer, str]:
         if self._store is not None:
             try:
                 entry = self._store.get(key)
@@ -324,7 +345,7 @@ class OpenAIGrounder:
             if entry is not None:
                 self._count("store_hits")
                 return Answer(list(entry["parsed"]["names"]), entry["parsed"].get("reason", "")), key
-        body = self._body(request["messages"], request["response_format"])
+        body = self._body(request["messages"], request["response_format"], crop)
         first = self._complete(kind, body, raw=None)
         usage = dict(first.usage)
         text, followup = first.text, False
@@ -335,7 +356,7 @@ class OpenAIGrounder:
             as_json = request["response_format"] is not None
             messages = [*request["messages"], {"role": "assistant", "content": first.text},
                         {"role": "user", "content": prompts.corrective_prompt(kind, as_json)}]
-            second = self._complete(kind, self._body(messages, request["response_format"]), raw=first.text)
+            second = self._complete(kind, self._body(messages, request["response_format"], crop), raw=first.text)
             usage = {k: usage.get(k, 0) + second.usage.get(k, 0) for k in set(usage) | set(second.usage)}
             text, followup = second.text, True
             try:
@@ -352,17 +373,40 @@ class OpenAIGrounder:
                                       first.seconds, followup))
         return ans, key
 
-    def _body(self, messages: list[dict[str, str]], rf: dict[str, Any] | None) -> dict[str, Any]:
+    def _body(self, messages: list[dict[str, str]], rf: dict[str, Any] | None,
+              crop: ImageCrop | None = None) -> dict[str, Any]:
+        """The wire request; with a crop, the first (user) message is the prompt text and the image."""
+        if crop is not None:
+            first = {"role": "user", "content": [{"type": "text", "text": messages[0]["content"]},
+                                                 {"type": "image_url", "image_url": {"url": crop.data_uri()}}]}
+            messages = [first, *messages[1:]]
         body: dict[str, Any] = {"model": self.model, "messages": messages, **self.params}
         if rf is not None:
             body["response_format"] = rf
         return body
 
+    def _refuse_vision(self, why: str) -> None:
+        """The server refused the first request with an image: no later vision question is sent; each is
+        this one clear error (llm_error), and run.json warns once."""
+        with self._lock:
+            if self._vision_refused is None:
+                self._vision_refused = (
+                    f"the server refused the object crop ({why}): is {self.model!r} a vision model? "
+                    "set [grounding] vision = false for a text-only one")
+                self.warnings.append(self._vision_refused)
+        self._count("llm_errors")
+        raise GroundingError(f"part prompt: {self._vision_refused}", status=Status.LLM_ERROR) from None
+
     def _complete(self, kind: Kind, body: dict[str, Any], raw: str | None):
         assert self._client is not None
+        if self._vision_refused is not None and _has_image(body):
+            self._count("llm_errors")
+            raise GroundingError(f"part prompt: {self._vision_refused}", status=Status.LLM_ERROR)
         try:
             result = self._client.complete(body)
         except LLMError as exc:
+            if exc.status in (400, 415, 422) and _has_image(body) and not self._vision_ok:
+                self._refuse_vision(str(exc))
             if exc.status == 400 and "response_format" in body and self._probing():
                 self._format = "text"
                 self.warnings.append(
@@ -378,7 +422,19 @@ class OpenAIGrounder:
                                  status=Status.LLM_ERROR, raw=result.text)
         if "response_format" in body and self._probing():
             self._format = "json"  # the server took the schema
+        if _has_image(body):
+            self._vision_ok = True  # later refusals of an image are this record's llm_error, not the run's
         return result
+
+
+def _crop(method: str, args: tuple) -> ImageCrop | None:
+    """A vision part question's crop (its third argument), else None."""
+    return args[2] if method == "choose_part" and len(args) > 2 else None
+
+
+def _has_image(body: dict[str, Any]) -> bool:
+    content = body["messages"][0].get("content")
+    return isinstance(content, list) and any(p.get("type") == "image_url" for p in content)
 
 
 class _FormatRejected(Exception):

@@ -13,6 +13,7 @@ from schemas.rle import encode_mask
 from schemas.status import Status
 from stages.base import Batch, Row, Stage
 from stages.ground.base import Grounder, GroundingError, PartChoice, check_mode, record_grounding_error
+from stages.ground.vision import part_questions
 from stages.segment.base import PartRequest, Segmenter, clip_to_box
 from storage.datafiles import load_rgb
 
@@ -70,12 +71,12 @@ class SegmentStage(Stage):
         search.queue = [p for p in choice.parts if p not in tried]
         search.reason = choice.reason
 
-    def _first_names(self, search: _PartSearch) -> None:
+    def _first_names(self, search: _PartSearch, question: tuple) -> None:
         row = search.row
         if self.mode == "vlm_only":
             search.queue, search.reason = [row["task"]], "vlm_only: the affordance word itself"
             return
-        self._ask(search, lambda: self.grounder.choose_part(row["task"], row["object_label"]))
+        self._ask(search, lambda: self.grounder.choose_part(*question))
 
     def _next_round(self, search: _PartSearch) -> None:
         """No name of this round gave a mask: re-prompt for alternatives, or give up."""
@@ -92,12 +93,14 @@ class SegmentStage(Stage):
     def process(self, rows: Batch) -> None:
         images: dict[str, object] = {}
         searches = []
-        if self.mode != "vlm_only":
-            self.grounder.prefetch([("choose_part", (r["task"], r["object_label"])) for r in rows])
-        for row in rows:
+        questions = [()] * len(rows)
+        if self.mode != "vlm_only":  # (task, object), with the object's crop for a vision grounder
+            questions = part_questions(self.grounder, rows, images, load_rgb)
+            self.grounder.prefetch([("choose_part", q) for q in questions])
+        for row, question in zip(rows, questions, strict=True):
             search = _PartSearch(row)
             row["parts_tried"], row["part_reasons"] = list(row["parts_tried"] or []), list(row["part_reasons"] or [])
-            self._first_names(search)
+            self._first_names(search, question)
             if not search.done and not search.queue:
                 search.done = True
             searches.append(search)

@@ -1,0 +1,159 @@
+"""`[grounding] vision = true`: the part prompt goes with the object's crop as an image_url content part; the
+crop is keyed (its digest), counted as a vision prompt, and a server that refuses images says so once."""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import pickle
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from llm_server import LLMServer, NameSegmenter, PaperBrain, Reply
+from typer.testing import CliRunner
+
+from cache.store import PromptStore, StoreError, validate_entry
+from schemas.record import new_record
+from schemas.status import Status
+from stages.ground.base import GROUNDERS
+from stages.ground.prompts import part_prompt
+from stages.ground.stage import GroundStage
+from stages.ground.vision import ImageCrop, crop_object
+from stages.segment.stage import SegmentStage
+from tools.cli import app
+
+TABLE = {("knife", "cut"): ["blade"], ("mug", "contain"): ["inner body"]}
+BOX = [0.0, 0.0, 32.0, 32.0]  # 32 x 32: the red object (the test segmenter masks [1:5, 1:5])
+
+
+class VisionBrain(PaperBrain):
+    """Answers like PaperBrain from the text part; keeps the images it was sent (decoded, BGR)."""
+
+    def __init__(self, table, refuse_images: bool = False):
+        super().__init__(table)
+        self.refuse_images = refuse_images
+        self.images: list[tuple[str, bytes]] = []  # (the prompt text, the JPEG bytes)
+
+    def __call__(self, body: dict[str, Any]) -> Reply:
+        content = body["messages"][0]["content"]
+        if isinstance(content, list):
+            if self.refuse_images:
+                return Reply(status=400, body={"error": {"message": "image input is not supported"}})
+            text = next(p["text"] for p in content if p["type"] == "text")
+            url = next(p["image_url"]["url"] for p in content if p["type"] == "image_url")
+            assert url.startswith("data:image/jpeg;base64,")
+            self.images.append((text, base64.b64decode(url.split(",", 1)[1])))
+            body = {**body, "messages": [{"role": "user", "content": text}, *body["messages"][1:]]}
+        return super().__call__(body)
+
+
+def rows(tmp_path, boxes: list[list[float]], obj: str = "knife", task: str = "cut") -> list[dict]:
+    out = []
+    for i, box in enumerate(boxes):
+        img = np.full((48, 64, 3), 60, np.uint8)  # BGR grey
+        x0, y0, x1, y1 = (int(v) for v in box)
+        img[y0:y1, x0:x1] = (0, 0, 255)  # red object
+        path = tmp_path / f"img{i}.png"
+        cv2.imwrite(str(path), img)
+        rec = new_record({"item_id": f"item{i}", "rgb_path": str(path), "objects": [obj]}, task)
+        rec["detections"] = [{"label": obj, "score": 0.9, "box": list(box)}]
+        out.append(rec)
+    return out
+
+
+def label(g, batch: list[dict]) -> list[dict]:
+    seg = NameSegmenter({("knife", "blade"), ("mug", "inner body")})
+    for stage in (GroundStage(g), SegmentStage(seg, g)):
+        stage.setup()
+        batch = stage(batch)
+    return batch
+
+
+def test_the_object_crop_arrives_with_the_part_prompt(tmp_path):
+    brain = VisionBrain(TABLE)
+    with LLMServer(brain) as srv:
+        g = GROUNDERS.create("openai:vlm", base_url=srv.base_url, vision=True, vision_max_side=16,
+                             store=str(tmp_path / "store"))
+        out = label(g, rows(tmp_path, [BOX]))
+        g.close()
+    assert out[0]["status"] == "pending" and out[0]["part"] == "blade" and out[0]["mask"] is not None
+    assert isinstance(srv.requests[0]["messages"][0]["content"], str)  # the object prompt stays text
+    assert len(brain.images) == 1
+    text, jpeg = brain.images[0]
+    assert text == part_prompt("cut", "knife")
+    crop = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert crop.shape == (16, 16, 3)  # 32 x 32 box, longest side 16
+    b, gr, r = crop.reshape(-1, 3).mean(axis=0)
+    assert r > 200 and b < 40 and gr < 40  # the object's pixels, not the grey around it
+    entries = {e["kind"]: e for e in PromptStore(tmp_path / "store").entries()}
+    assert entries["part"]["request"]["image"]["sha256"] == hashlib.sha256(jpeg).hexdigest()
+    assert entries["part"]["key"] in out[0]["prompt_keys"]
+    assert "image" not in entries["objects"]["request"]
+    assert "base64" not in json.dumps(entries["part"])  # the store keeps the digest, never the pixels
+
+
+def test_each_crop_is_its_own_prompt_and_cache_stats_counts_vision(tmp_path):
+    brain = VisionBrain(TABLE)
+    with LLMServer(brain) as srv:
+        g = GROUNDERS.create("openai:vlm", base_url=srv.base_url, vision=True, store=str(tmp_path / "store"))
+        label(g, rows(tmp_path, [BOX, [4.0, 4.0, 30.0, 20.0], BOX]))
+        g.close()
+    assert len(brain.images) == 2  # two distinct crops (the third is the first one again: memo)
+    res = CliRunner().invoke(app, ["cache", "stats", "-s", str(tmp_path / "store")])
+    assert res.exit_code == 0, res.output
+    assert "prompts: text 1, vision 2" in res.output and "one per image" in res.output
+    st = json.loads(CliRunner().invoke(app, ["cache", "stats", "-s", str(tmp_path / "store"), "--json"]).output)
+    assert st["by_modality"] == {"text": 1, "vision": 2}
+
+
+def test_a_server_that_refuses_images_gives_one_clear_error(tmp_path):
+    brain = VisionBrain(TABLE, refuse_images=True)
+    with LLMServer(brain) as srv:
+        g = GROUNDERS.create("openai:textonly", base_url=srv.base_url, vision=True, store="none")
+        out = label(g, rows(tmp_path, [BOX, [4.0, 4.0, 30.0, 20.0]]))
+        info = g.info()
+        g.close()
+    with_image = [r for r in srv.requests if isinstance(r["messages"][0]["content"], list)]
+    assert len(with_image) == 1  # the first refusal decides; nothing more is sent with an image
+    assert [r["status"] for r in out] == [Status.LLM_ERROR.value] * 2
+    assert all("is 'textonly' a vision model? set [grounding] vision = false" in r["error"] for r in out)
+    assert len(info["warnings"]) == 1 and "refused the object crop" in info["warnings"][0]
+
+
+def test_vision_off_sends_no_image_and_the_crop_travels_by_digest(tmp_path):
+    brain = VisionBrain(TABLE)
+    with LLMServer(brain) as srv:
+        g = GROUNDERS.create("openai:m", base_url=srv.base_url, store="none")
+        assert g.info()["vision_max_side"] is None
+        label(g, rows(tmp_path, [BOX]))
+        g.close()
+    assert brain.images == [] and all(isinstance(r["messages"][0]["content"], str) for r in srv.requests)
+    crop = crop_object(np.zeros((10, 20, 3), np.uint8), None, 8)
+    assert (crop.width, crop.height) == (8, 4)
+    same = pickle.loads(pickle.dumps(crop))
+    assert same == crop and hash(same) == hash(crop) and same != ImageCrop(b"other", 1, 1)
+
+
+def test_a_malformed_image_field_in_an_entry_is_refused(tmp_path):
+    brain = VisionBrain(TABLE)
+    with LLMServer(brain) as srv:
+        g = GROUNDERS.create("openai:vlm", base_url=srv.base_url, vision=True, store=str(tmp_path / "store"))
+        label(g, rows(tmp_path, [BOX]))
+        g.close()
+    entry = next(e for e in PromptStore(tmp_path / "store").entries() if e["kind"] == "part")
+    for bad in ({"sha256": "x" * 64}, {**entry["request"]["image"], "sha256": "zz"},
+                {**entry["request"]["image"], "width": "16"}):
+        broken = {**entry, "request": {**entry["request"], "image": bad}}
+        with pytest.raises(StoreError, match="request.image"):
+            validate_entry(broken, "line 1")
+
+
+@pytest.mark.parametrize("value", [8, 10_000, "448"])
+def test_vision_max_side_is_checked(value):
+    from storage.errors import SpecError
+
+    with pytest.raises(SpecError, match="vision_max_side"):
+        GROUNDERS.create("openai:m", base_url="http://127.0.0.1:9/v1", vision=True, vision_max_side=value)

@@ -3,7 +3,8 @@
 `LLMServer(brain)` answers POST /v1/chat/completions. Scripted replies queued with `push(...)` are used
 first (one per request, in order); after that `brain(body) -> Reply` answers. `PaperBrain` answers the
 paper's three prompts from a {(object, task): [parts]} table in the paper's `Objects:` / `Part:` /
-`Reason:` format (or JSON when the request asks for a json_schema response format).
+`Reason:` format (or JSON when the request asks for a json_schema response format); a vision prompt
+(content parts: text and a JPEG data-URI image) is answered from its text, and its image kept in `images`.
 
 Every request body and its headers are recorded in `requests` / `headers`. A reply with a `stream` is
 sent chunked, piece by piece, and `streamed` counts the body bytes the client took before it hung up
@@ -12,6 +13,7 @@ sent chunked, piece by piece, and `streamed` counts the body bytes the client to
 
 from __future__ import annotations
 
+import base64
 import json
 import re
 import socket
@@ -77,10 +79,19 @@ class PaperBrain:
         self.table = {(o, t.replace("_", " ")): list(p) for (o, t), p in table.items()}
         self.slow_s = slow_s
         self.asked: dict[str, int] = {}
+        self.images: list[tuple[str, bytes]] = []  # (prompt text, JPEG) of every vision prompt
         self._lock = threading.Lock()
 
     def __call__(self, body: dict[str, Any]) -> Reply:
         prompt = body["messages"][0]["content"]
+        if isinstance(prompt, list):  # a vision prompt: its text part, and the image kept (JPEG bytes)
+            text = next(p["text"] for p in prompt if p.get("type") == "text")
+            url = next(p["image_url"]["url"] for p in prompt if p.get("type") == "image_url")
+            if not url.startswith("data:image/jpeg;base64,"):
+                return Reply(status=400, body={"error": {"message": "images must be JPEG data URIs"}})
+            with self._lock:
+                self.images.append((text, base64.b64decode(url.split(",", 1)[1])))
+            prompt = text
         with self._lock:
             self.asked[prompt] = self.asked.get(prompt, 0) + 1
         if self.slow_s:

@@ -3,7 +3,6 @@ crop is keyed (its digest), counted as a vision prompt, and a server that refuse
 
 from __future__ import annotations
 
-import base64
 import hashlib
 import json
 import pickle
@@ -30,23 +29,15 @@ BOX = [0.0, 0.0, 32.0, 32.0]  # 32 x 32: the red object (the test segmenter mask
 
 
 class VisionBrain(PaperBrain):
-    """Answers like PaperBrain from the text part; keeps the images it was sent (decoded, BGR)."""
+    """PaperBrain (which keeps the images it is sent), or a text-only server that refuses images with 400."""
 
     def __init__(self, table, refuse_images: bool = False):
         super().__init__(table)
         self.refuse_images = refuse_images
-        self.images: list[tuple[str, bytes]] = []  # (the prompt text, the JPEG bytes)
 
     def __call__(self, body: dict[str, Any]) -> Reply:
-        content = body["messages"][0]["content"]
-        if isinstance(content, list):
-            if self.refuse_images:
-                return Reply(status=400, body={"error": {"message": "image input is not supported"}})
-            text = next(p["text"] for p in content if p["type"] == "text")
-            url = next(p["image_url"]["url"] for p in content if p["type"] == "image_url")
-            assert url.startswith("data:image/jpeg;base64,")
-            self.images.append((text, base64.b64decode(url.split(",", 1)[1])))
-            body = {**body, "messages": [{"role": "user", "content": text}, *body["messages"][1:]]}
+        if self.refuse_images and isinstance(body["messages"][0]["content"], list):
+            return Reply(status=400, body={"error": {"message": "image input is not supported"}})
         return super().__call__(body)
 
 

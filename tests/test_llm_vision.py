@@ -148,3 +148,25 @@ def test_vision_max_side_is_checked(value):
 
     with pytest.raises(SpecError, match="vision_max_side"):
         GROUNDERS.create("openai:m", base_url="http://127.0.0.1:9/v1", vision=True, vision_max_side=value)
+
+
+def test_vision_through_the_pipeline_one_request_per_distinct_crop(ray_local, tmp_path):
+    """Under Ray the crop travels to the run's grounder actor by value and is keyed by digest: identical
+    crops from different items and workers are one request."""
+    from test_llm_pipeline import write_corpus
+
+    from pipeline.config import load_config
+    from pipeline.run import label as run_label
+
+    manifest = write_corpus(tmp_path / "data", 8, ["knife", "mug"], {"knife": ["cut"], "mug": ["contain"]})
+    brain = PaperBrain(TABLE)
+    with LLMServer(brain) as srv:
+        summary = run_label(manifest, tmp_path / "out", load_config(None, {
+            "detector": {"backend": "gt"}, "segmenter": {"backend": "gt"}, "grasp": {"backend": "none"},
+            "grounding": {"backend": "openai:vlm", "base_url": srv.base_url, "vision": True},
+            "run": {"workers": 2, "batch_size": 2, "progress": False},
+        }))
+    assert summary["records"]["by_status"] == {"ok": 8}
+    assert len(brain.images) == 2  # every item shows the same picture: one crop per (object, task)
+    assert {t for t, _ in brain.images} == {part_prompt("cut", "knife"), part_prompt("contain", "mug")}
+    assert summary["grounding"]["vision_max_side"] == 448

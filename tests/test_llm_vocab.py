@@ -135,6 +135,8 @@ def test_the_ground_stage_finds_a_detection_written_in_another_form() -> None:
 
     row = {"task": "contain", "status": "pending", "prompt_keys": [], "stage_ms": {},
            "detections": [{"label": "coffee  mug", "score": 0.9, "box": [0, 0, 4, 4]}]}
-    GroundStage(Answers()).process([row])
+    from stages.ground.cached import cached
+
+    GroundStage(cached(Answers())).process([row])  # the stages get a grounder behind the one cache
     assert row["status"] == "pending" and row["object_label"] == "coffee  mug"
     assert row["object_candidates"] == ["coffee  mug"]

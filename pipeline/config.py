@@ -184,7 +184,7 @@ def with_absolute_paths(config: RunConfig, cwd: Path | None = None) -> RunConfig
     for section in (config.detector, config.segmenter, config.grounding, config.grasp):
         section.backend = _absolute_arg(section.backend, cwd)
     store = config.grounding.options.get("store")
-    if isinstance(store, str) and store and store != "none" and not Path(store).is_absolute():
+    if isinstance(store, str) and store and store.lower() not in ("none", "out") and not Path(store).is_absolute():
         config.grounding.options["store"] = str((cwd / store).resolve())
     part_detector = config.segmenter.options.get("part_detector")
     if isinstance(part_detector, str):

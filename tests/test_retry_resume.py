@@ -93,12 +93,12 @@ def test_retry_flags_are_checked(tmp_path):
     assert res.exit_code == 2 and "--retry needs statuses" in res.output
 
 
-def config(base_url: str, **extra):
+def config(base_url: str, batch_size: int = 4, **extra):
     return load_config(None, {
         "detector": {"backend": "gt"}, "segmenter": {"backend": "gt"}, "grasp": {"backend": "none"},
         "grounding": {"backend": "openai:test-model", "base_url": base_url, "max_retries": 0, "backoff_s": 0.0,
                       "backoff_max_s": 0.0, **extra},
-        "run": {"workers": 1, "batch_size": 4, "progress": False},
+        "run": {"workers": 1, "batch_size": batch_size, "progress": False},
     })
 
 
@@ -125,8 +125,9 @@ def test_an_outage_then_resume_retry_relabels_those_records(ray_local, tmp_path)
 
 
 SMALL_BATCHES = ("[detector]\nbatch_size = 1\n[segmenter]\nbatch_size = 1\n"
-                 "[grounding]\nbatch_size = 1\nmax_retries = 0\nbackoff_s = 0.0\nbackoff_max_s = 0.0\n")
-ARGS = ["--detector", "gt", "--segmenter", "gt", "--grounding", "openai:test-model", "--grasp", "none",
+                 '[grounding]\nbackend = "openai:test-model"\nbatch_size = 1\nmax_retries = 0\nbackoff_s = 0.0\n'
+                 "backoff_max_s = 0.0\n")
+ARGS = ["--detector", "gt", "--segmenter", "gt", "--grasp", "none",
         "--batch-size", "1", "--workers", "1", "--no-progress"]
 
 
@@ -146,26 +147,23 @@ def _kill_after_a_new_shard(manifest, out, args, env, before: set[str], timeout=
 
 
 def test_sigkill_during_a_retrying_resume_then_resume_again(ray_local, tmp_path):
+    """The outage run and the final resume run in this process; the retrying resume that is SIGKILLed
+    part way is an `oval label` process of its own."""
     manifest = write_corpus(tmp_path / "data", 12, OBJECTS, TASKS)
     out = tmp_path / "out"
     cfg = tmp_path / "run.toml"
     cfg.write_text(SMALL_BATCHES)
-    res = subprocess.run([*OVAL, "label", str(manifest), "-o", str(out), "-c", str(cfg), *ARGS], cwd=ROOT,
-                         env={**os.environ, "OPENAI_BASE_URL": DOWN}, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 1, res.stderr  # every record llm_error
+    first = label(manifest, out, config(DOWN, batch_size=1))
+    assert set(first["records"]["by_status"]) == {"llm_error"}
     before = {p.name for p in (out / "records").glob("shard-*.parquet")}
-    assert set(read_records(out, ["status"]).column("status").to_pylist()) == {"llm_error"}
     with LLMServer(PaperBrain(TABLE, slow_s=0.05)) as srv:
-        env = {"OPENAI_BASE_URL": srv.base_url}
-        _kill_after_a_new_shard(manifest, out, ["-c", str(cfg), *ARGS, "--resume", "--retry", "llm_error"], env,
-                                before)
+        _kill_after_a_new_shard(manifest, out, ["-c", str(cfg), *ARGS, "--resume", "--retry", "llm_error"],
+                                {"OPENAI_BASE_URL": srv.base_url}, before)
         mid = _keys(read_records(out, ["item_id", "task"], must_exist=False))
         assert not mid or max(mid.values()) == 1  # killed part way: never a record twice
-        res = subprocess.run([*OVAL, "label", str(manifest), "-o", str(out), "-c", str(cfg), *ARGS, "--resume",
-                              "--retry", "llm_error"], cwd=ROOT, env={**os.environ, **env}, capture_output=True,
-                             text=True, timeout=300)
-        assert res.returncode == 0, res.stderr
+        last = label(manifest, out, config(srv.base_url), resume=True, retry={"llm_error"})
         label(manifest, tmp_path / "ref", config(srv.base_url, store="none"))
+    assert "llm_error" not in last["records"]["by_status"]
     records = read_records(out)
     assert max(_keys(records).values()) == 1 and len(records) == 24
     assert _outcome(records) == _outcome(read_records(tmp_path / "ref"))

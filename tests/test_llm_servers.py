@@ -81,7 +81,8 @@ def test_auto_through_the_pipeline_one_warning_and_the_choice_in_run_json(ray_lo
     cfg.write_text('[grounding]\nbackend = "openai:m"\nstructured_output = "auto"\nbackoff_s = 0.01\n')
     with LLMServer(NoSchemaBrain(TABLE)) as srv:
         res = runner.invoke(app, ["label", str(manifest), "-o", str(tmp_path / "out"), "-c", str(cfg),
-                                  "--detector", "gt", "--segmenter", "gt", "--grasp", "none", "--workers", "1", "--no-progress"],
+                                  "--detector", "gt", "--segmenter", "gt", "--grasp", "none", "--workers", "1",
+                                  "--no-progress"],
                             env={"OPENAI_BASE_URL": srv.base_url})
     assert res.exit_code == 0, res.output
     assert res.output.count("warning: the server rejected response_format") == 1

@@ -7,8 +7,9 @@ with a segmenter that finds the first name (no re-prompt):
   text:   the part prompt is names only: one request for all N records (the rest are memo hits).
   vision: each record's crop (longest side vision_max_side, JPEG) goes with it: N requests.
 
-Printed: the crop encode time per record, the request body sizes, the stage's time per record for both,
-and their ratio. No store (each run asks the server), so the figures are the first run's.
+Printed: the crop encode time per record, the request body sizes, the stage's time per record for both
+(the fastest of --repeat alternated runs, after a warm-up that decodes the images), and their ratio. No
+store (each run asks the server), so the figures are a first run's.
 
   .venv/bin/python tools/bench/bench_grounding_vision.py --records 200
 """
@@ -57,13 +58,25 @@ class BoxSegmenter(NameSegmenter):
         return out
 
 
-def corpus(folder: Path, n: int, size: tuple[int, int], seed: int) -> list[dict]:
-    """n 640x480-like images, a textured 'mug' box at a random place in each; records after grounding."""
+def picture(rng: np.random.Generator, h: int, w: int, texture: str) -> np.ndarray:
+    """noise: every pixel random (JPEG's worst case); smooth: gradients and a few shapes (photo-like)."""
+    if texture == "noise":
+        return rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = np.stack([(xx * 255 // w), (yy * 255 // h), ((xx + yy) * 127 // (w + h))], axis=-1).astype(np.uint8)
+    for _ in range(6):
+        c = tuple(int(v) for v in rng.integers(0, 255, 3))
+        cv2.circle(base, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(10, h // 3)), c, -1)
+    return cv2.GaussianBlur(base, (5, 5), 0)
+
+
+def corpus(folder: Path, n: int, size: tuple[int, int], seed: int, texture: str) -> list[dict]:
+    """n images, a 'mug' box at a random place in each; records after grounding."""
     rng = np.random.default_rng(seed)
     h, w = size
     rows = []
     for i in range(n):
-        img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        img = picture(rng, h, w, texture)
         bw, bh = int(rng.integers(w // 4, w // 2)), int(rng.integers(h // 4, h // 2))
         x0, y0 = int(rng.integers(0, w - bw)), int(rng.integers(0, h - bh))
         path = folder / f"img{i:05d}.png"
@@ -100,9 +113,11 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--texture", choices=("smooth", "noise"), default="smooth")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each path (the fastest is reported)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        rows = corpus(Path(tmp), args.records, (args.height, args.width), args.seed)
+        rows = corpus(Path(tmp), args.records, (args.height, args.width), args.seed, args.texture)
         # the crop alone: cut, scale, JPEG-encode (image already decoded, as in the stage)
         images = [load_rgb(r["rgb_path"]) for r in rows]
         times, sizes = [], []
@@ -113,12 +128,18 @@ def main() -> None:
             sizes.append(len(crop.jpeg))
         brain = PaperBrain(TABLE)
         with LLMServer(brain) as srv:
-            text_s, text_req = run_stage(srv.base_url, rows, False, args.side)
-            vision_s, vision_req = run_stage(srv.base_url, rows, True, args.side)
+            run_stage(srv.base_url, rows, False, args.side)  # warm-up: images decoded (and cached) once
+            text_runs, vision_runs = [], []
+            for _ in range(args.repeat):  # alternated, so that load on the machine hits both alike
+                text_runs.append(run_stage(srv.base_url, rows, False, args.side))
+                vision_runs.append(run_stage(srv.base_url, rows, True, args.side))
+            text_s, text_req = min(text_runs)
+            vision_s, vision_req = min(vision_runs)
             text_body = next(len(json.dumps(b)) for b in srv.requests if isinstance(b["messages"][0]["content"], str))
             vision_bodies = [len(json.dumps(b)) for b in srv.requests if isinstance(b["messages"][0]["content"], list)]
     n = args.records
-    print(f"{n} records, {args.width}x{args.height} images, vision_max_side {args.side}, loopback server")
+    print(f"{n} records, {args.width}x{args.height} {args.texture} images, vision_max_side {args.side}, "
+          "loopback server")
     print(f"crop + JPEG encode: median {statistics.median(times) * 1e3:.2f} ms per record "
           f"(p90 {sorted(times)[int(0.9 * n)] * 1e3:.2f} ms); JPEG median {statistics.median(sizes) / 1024:.1f} KiB")
     print(f"request body: text {text_body} bytes; vision median {statistics.median(vision_bodies) / 1024:.1f} KiB "

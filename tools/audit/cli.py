@@ -53,7 +53,7 @@ def audit(
         Path | None,
         typer.Option(
             "--store",
-            help="Prompt store to show prompts from [default: OUT/prompt-store].",
+            help="Prompt store to show prompts from [default: OUT/prompt-store, else the store run.json names].",
             show_default=False,
         ),
     ] = None,

@@ -289,7 +289,8 @@ def _sort_line(asked: str, used: str) -> str:
 
 def _store_line(path: Path | None, lookup: PromptLookup | None) -> str:
     if path is None or lookup is None:
-        return "No prompt store found (OUT/prompt-store or --store): records list their prompt keys only."
+        return ("No prompt store found (OUT/prompt-store, the store run.json names, or --store): records list their "
+                "prompt keys only.")
     total = lookup.found + lookup.missed
     where = f"<code>{_h(path)}</code>"
     return f"Prompts and answers from the prompt store {where}: {lookup.found} of {total} keys found."

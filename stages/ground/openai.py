@@ -405,14 +405,14 @@ class OpenAIGrounder:
         try:
             result = self._client.complete(body)
         except LLMError as exc:
-            if exc.status in (400, 415, 422) and _has_image(body) and not self._vision_ok:
-                self._refuse_vision(str(exc))
             if exc.status == 400 and "response_format" in body and self._probing():
-                self._format = "text"
+                self._format = "text"  # (a request with an image is asked again as text, and so tests it)
                 self.warnings.append(
                     f'the server rejected response_format ({exc}): structured_output = "auto" uses the text '
                     "format for this run")
                 raise _FormatRejected() from None
+            if exc.status in (400, 415, 422) and _has_image(body) and not self._vision_ok:
+                self._refuse_vision(str(exc))
             self._count("llm_errors")
             raise GroundingError(f"{kind} prompt: LLM server failed: {exc}", status=Status.LLM_ERROR,
                                  raw=raw) from None

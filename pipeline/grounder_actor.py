@@ -94,6 +94,12 @@ def start_grounder_actor(run_name: str, spec: str, options: dict[str, Any], cont
     return handle
 
 
+def grounder_info(handle: Any) -> dict[str, Any]:
+    """What the grounder says about itself at the end of the run (for run.json: its store, the output
+    format a server's probe chose, warnings to print once)."""
+    return dict(ray.get(handle.describe.remote())["info"])
+
+
 def stop_grounder_actor(handle: Any) -> dict[str, int]:
     """Final usage counters, then the actor is closed and killed."""
     usage = ray.get(handle.usage.remote())
@@ -127,7 +133,9 @@ class ActorClient:
     def choose_objects(self, task: str, objects: list[str]) -> ObjectChoice:
         return self._call("choose_objects", task, list(objects))
 
-    def choose_part(self, task: str, object_name: str) -> PartChoice:
+    def choose_part(self, task: str, object_name: str, crop: Any = None) -> PartChoice:
+        if crop is not None:  # a vision grounder's question carries the object's crop
+            return self._call("choose_part", task, object_name, crop)
         return self._call("choose_part", task, object_name)
 
     def alternatives(self, task: str, object_name: str, tried: list[str]) -> PartChoice:
@@ -148,4 +156,4 @@ class RemoteGrounder(CachedGrounder):
         return ray.get(self.backend.handle.usage.remote())
 
 
-__all__ = ["METHODS", "RemoteGrounder", "actor_name", "start_grounder_actor", "stop_grounder_actor"]
+__all__ = ["METHODS", "RemoteGrounder", "actor_name", "grounder_info", "start_grounder_actor", "stop_grounder_actor"]

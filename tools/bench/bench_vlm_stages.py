@@ -23,7 +23,8 @@ Per backend, on the same synthesized UMD-layout images (`oval synth umd`, 640x48
           preprocessing calls (OWLv2's OpenCV resize, the processors, the tokenizer) and the model's forward at
           the backend's batch size, on images already decoded, on exactly the work the run did (one request per
           image for a detector; for a segmenter the object-box requests the records name: every part tried),
-          timed after a warm-up. sam's part boxes come from a tiny OWLv2 (32 px) inside the run; bare runs
+          timed after a one-request warm-up. --repeat N interleaves N inside runs with N bare passes and
+          keeps the best of each (the machine's load changes under both). sam's part boxes come from a tiny OWLv2 (32 px) inside the run; bare runs
           SAM alone, with the object box as the prompt.
 images/s = images / seconds; ratio = inside (stage_ms) / bare (pre + forward). Goal: >= 0.90.
 Both sides run torch with --threads threads (the subprocess gets OMP_NUM_THREADS; without it Ray gives
@@ -175,6 +176,7 @@ def run_config(backend: str, spec: str, args: argparse.Namespace, part_detector:
 
 
 def run_inside(backend: str, spec: str, manifest: Path, work: Path, args, part_detector: str | None) -> dict:
+    work.mkdir(parents=True, exist_ok=True)
     cfg = work / f"{backend}.toml"
     cfg.write_text(run_config(backend, spec, args, part_detector))
     out = work / f"out-{backend}"
@@ -330,23 +332,22 @@ def workload(backend: str, records: list[dict], images: dict[str, np.ndarray]) -
     return out
 
 
-def run_bare(backend: str, spec: str, requests: list, args, part_detector: str | None) -> Bare:
+def load_bare(backend: str, spec: str, requests: list, args, part_detector: str | None) -> Any:
+    """The backend object, set up and warmed up on one request (its processor and model are what bare uses)."""
     opts: dict[str, Any] = {"device": args.device, "dtype": args.dtype, "batch_size": args.batch_size}
     if backend == "sam":
         opts["part_detector"] = part_detector  # constructed (and loaded) but not used by the bare loop
     reg = DETECTORS if KIND[backend] == "detector" else SEGMENTERS
     model = reg.create(spec, **opts)
     model.setup()
-    fn = BARE[backend]
-    fn(model, requests[: args.batch_size], Clock(args.device))  # warm-up
-    best: Bare | None = None
-    for _ in range(args.repeat):
-        clock = Clock(args.device)
-        fn(model, requests, clock)
-        if best is None or clock.pre + clock.forward < best.pre_s + best.forward_s:
-            best = Bare(clock.pre, clock.forward)
-    assert best is not None
-    return best
+    BARE[backend](model, requests[:1], Clock(args.device))
+    return model
+
+
+def bare_pass(backend: str, model: Any, requests: list, device: str) -> Bare:
+    clock = Clock(device)
+    BARE[backend](model, requests, clock)
+    return Bare(clock.pre, clock.forward)
 
 
 # -- main ---------------------------------------------------------------------------------------------
@@ -361,7 +362,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch CPU threads, both sides")
     ap.add_argument("--batch-size", type=int, default=4, help="the backend's batch_size (its default: 4)")
     ap.add_argument("--workers", type=int, default=1, help="actors per stage inside `oval label`")
-    ap.add_argument("--repeat", type=int, default=1, help="bare passes (best of)")
+    ap.add_argument("--repeat", type=int, default=2, help="interleaved inside runs and bare passes (best of each)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", type=Path, default=None, help="keep the models, data and runs in this folder")
     args = ap.parse_args()
@@ -396,10 +397,19 @@ def main() -> None:
             path = BUILD[backend](work / "models")
             spec = f"{backend}:{path}"
             built = time.perf_counter() - t0
-            inside = run_inside(backend, spec, manifest, work, args, part_detector if backend == "sam" else None)
-            images = {p: load_rgb(p) for p in {r["rgb_path"] for r in inside["records"]}}
-            requests = workload(backend, inside["records"], images)
-            bare = run_bare(backend, spec, requests, args, part_detector)
+            insides, bares, model, requests, images = [], [], None, [], {}
+            for i in range(args.repeat):  # interleaved, so a change in the machine's load hits both sides
+                insides.append(run_inside(backend, spec, manifest, work / str(i), args,
+                                          part_detector if backend == "sam" else None))
+                if model is None:
+                    recs = insides[0]["records"]
+                    images = {p: load_rgb(p) for p in {r["rgb_path"] for r in recs}}
+                    requests = workload(backend, recs, images)
+                    model = load_bare(backend, spec, requests, args, part_detector)
+                bares.append(bare_pass(backend, model, requests, args.device))
+            del model
+            inside = min(insides, key=lambda x: x["stage_s"])
+            bare = min(bares, key=lambda b: b.pre_s + b.forward_s)
             n = len(images)
             bare_s = bare.pre_s + bare.forward_s
             row = {
@@ -409,11 +419,14 @@ def main() -> None:
                 "ratio": bare_s / inside["stage_s"], "statuses": inside["statuses"], "build_s": built,
                 "load_now": os.getloadavg()[0],
             }
+            spread_in = ", ".join(f"{x['stage_s']:.1f}" for x in insides)
+            spread_bare = ", ".join(f"{b.pre_s + b.forward_s:.1f}" for b in bares)
             rows.append(row)
             print(f"  {backend}: {row['params_M']:.0f} M params (built in {built:.0f} s); {n} images, "
                   f"{len(requests)} requests; bare {bare.pre_s:.1f} s pre + {bare.forward_s:.1f} s forward; "
                   f"inside stage {inside['stage_s']:.1f} s, wall {inside['wall_s']:.1f} s "
                   f"(process {inside['process_s']:.1f} s); statuses {inside['statuses']}; "
+                  f"every pass: inside stage [{spread_in}] s, bare [{spread_bare}] s; "
                   f"load {row['load_now']:.1f}", flush=True)
             shutil.rmtree(path, ignore_errors=True)
         print()

@@ -24,8 +24,8 @@ Per backend, on the same synthesized UMD-layout images (`oval synth umd`, 640x48
           the backend's batch size, on images already decoded, on exactly the work the run did (one request per
           image for a detector; for a segmenter the object-box requests the records name: every part tried),
           timed after a one-request warm-up. --repeat N interleaves N inside runs with N bare passes and
-          keeps the best of each (the machine's load changes under both). sam's part boxes come from a tiny OWLv2 (32 px) inside the run; bare runs
-          SAM alone, with the object box as the prompt.
+          keeps the best of each (the machine's load changes under both). sam's part boxes come from a tiny
+          OWLv2 (32 px) inside the run; bare runs SAM alone, with the object box as the prompt.
 images/s = images / seconds; ratio = inside (stage_ms) / bare (pre + forward). Goal: >= 0.90.
 Both sides run torch with --threads threads (the subprocess gets OMP_NUM_THREADS; without it Ray gives
 an actor with num_cpus 0.5 one thread).

@@ -59,7 +59,6 @@ from stages.segment.base import SEGMENTERS, PartRequest  # noqa: E402
 from storage.datafiles import load_rgb  # noqa: E402
 from storage.run_folder import read_records  # noqa: E402
 from tests.helpers import tiny_models  # noqa: E402
-from tests.helpers.umd_data import make_umd  # noqa: E402
 
 BACKENDS = ("owlv2", "grounding-dino", "sam", "clipseg")
 KIND = {"owlv2": "detector", "grounding-dino": "detector", "sam": "segmenter", "clipseg": "segmenter"}
@@ -157,6 +156,16 @@ def param_count(path: Path) -> float:
             header = json.loads(fh.read(n))
         total += sum(int(np.prod(v["shape"])) for k, v in header.items() if k != "__metadata__")
     return total / 1e6
+
+
+def synth_corpus(work: Path, images: int, seed: int) -> Path:
+    """UMD-layout frames and their manifest, made in a subprocess, so the process that times the bare model
+    never loads the renderer (open3d) or its thread pools."""
+    code = ("import sys; from pathlib import Path; from tests.helpers.umd_data import make_umd; "
+            "print(make_umd(Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))[1])")
+    proc = subprocess.run([sys.executable, "-c", code, str(work), str(images), str(seed)], cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, check=True)
+    return Path(proc.stdout.strip().splitlines()[-1])
 
 
 # -- inside `oval label` ------------------------------------------------------------------------------
@@ -383,7 +392,7 @@ def main() -> None:
         raise SystemExit(2)
     work = Path(tempfile.mkdtemp(prefix="oval-vlm-bench-", dir=args.keep))
     try:
-        _, manifest = make_umd(work, scenes=args.images, seed=args.seed)
+        manifest = synth_corpus(work, args.images, args.seed)
         tiny = tiny_models.build_owlv2(work / "tiny", logit_bias=50.0, name="owlv2-eager")  # sam's part boxes
         part_detector = f"owlv2:{tiny}"
         gpu = torch.cuda.get_device_name(0) if args.device == "cuda" else "no GPU used"

@@ -147,6 +147,15 @@ def build_clipseg(root: Path) -> Path:
 BUILD = {"owlv2": build_owlv2, "grounding-dino": build_grounding_dino, "sam": build_sam, "clipseg": build_clipseg}
 
 
+def build_in_subprocess(backend: str, root: Path) -> Path:
+    """Build and save a model in a child process, so the timing process's heap never held a second copy."""
+    code = ("import sys; from pathlib import Path; from tools.bench.bench_vlm_stages import BUILD; "
+            "print(BUILD[sys.argv[1]](Path(sys.argv[2])))")
+    proc = subprocess.run([sys.executable, "-c", code, backend, str(root)], cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, check=True)
+    return Path(proc.stdout.strip().splitlines()[-1])
+
+
 def param_count(path: Path) -> float:
     """Millions of parameters in the saved safetensors files (read from their headers)."""
     total = 0
@@ -403,7 +412,7 @@ def main() -> None:
         rows = []
         for backend in backends:
             t0 = time.perf_counter()
-            path = BUILD[backend](work / "models")
+            path = build_in_subprocess(backend, work / "models")
             spec = f"{backend}:{path}"
             built = time.perf_counter() - t0
             insides, bares, model, requests, images = [], [], None, [], {}

@@ -21,6 +21,7 @@ from stages.grasp.base import GRASP_PLANNERS
 from stages.grasp.stage import GraspStage
 from stages.ground.base import Grounder
 from stages.ground.stage import GroundStage
+from stages.quality.stage import QualityStage
 from stages.segment.base import SEGMENTERS
 from stages.segment.stage import SegmentStage
 from storage.errors import SpecError
@@ -50,12 +51,24 @@ def _ground(config: RunConfig, context: RunContext, grounder: Grounder | None, s
 
 def _segment(config: RunConfig, context: RunContext, grounder: Grounder | None, specs: dict[str, str]) -> Stage:
     segmenter = SEGMENTERS.create(config.segmenter.backend, context=context, **config.segmenter.options)
-    return SegmentStage(segmenter, grounder, config.grounding.mode, config.grounding.max_reprompts)
+    return SegmentStage(segmenter, grounder, config.grounding.mode, config.grounding.max_reprompts,
+                        config.segmenter.max_part_iou)
 
 
 def _grasp(config: RunConfig, context: RunContext, grounder: Grounder | None, specs: dict[str, str]) -> Stage:
     planner = GRASP_PLANNERS.create(config.grasp.backend, context=context, **config.grasp.options)
     return GraspStage(planner, config.grasp.tasks)
+
+
+def _quality(config: RunConfig, context: RunContext, grounder: Grounder | None, specs: dict[str, str]) -> Stage:
+    spec = config.quality.cross_segmenter
+    cross = SEGMENTERS.create(spec, context=context) if spec else None
+    return QualityStage(config.quality, cross)
+
+
+def _quality_spec(config: RunConfig) -> str:
+    spec = config.quality.cross_segmenter
+    return f"score+cross:{spec}" if spec else "score"
 
 
 def _grounding_spec(config: RunConfig) -> str:
@@ -68,6 +81,7 @@ CHAIN: tuple[StageDecl, ...] = (
     StageDecl("segment", "segmenter", SegmentStage, _segment, lambda c: c.segmenter.backend, grounds=True),
     StageDecl("grasp", "grasp", GraspStage, _grasp, lambda c: c.grasp.backend if grasp_enabled(c) else "none",
               enabled=grasp_enabled),
+    StageDecl("quality", "quality", QualityStage, _quality, _quality_spec),
 )
 BY_NAME = {d.name: d for d in CHAIN}
 

@@ -1,4 +1,4 @@
-"""run.toml: sections [run], [detector], [segmenter], [grounding], [grasp].
+"""run.toml: sections [run], [detector], [segmenter], [grounding], [grasp], [quality].
 
 Each backend section has `backend = "<spec>"` plus keys the stage reads (listed below); every other key
 is an option of the chosen backend, which rejects keys it does not know. Flags override the file.
@@ -13,6 +13,8 @@ from typing import Any, get_type_hints
 
 from stages.grasp.base import DEFAULT_GRASP_TASKS
 from stages.ground.base import MODES
+from stages.quality.score import RANGES as QUALITY_RANGES
+from stages.quality.score import QualityThresholds
 from stages.registry import split_spec
 from storage.errors import ConfigError
 
@@ -38,6 +40,7 @@ class DetectorSection:
 @dataclass
 class SegmenterSection:
     backend: str = "gt"
+    max_part_iou: float = 0.85  # a part mask with this IoU with the object mask is the whole object: rejected
     options: dict[str, Any] = field(default_factory=dict)
 
 
@@ -57,12 +60,21 @@ class GraspSection:
 
 
 @dataclass
+class QualitySection(QualityThresholds):
+    """[quality]: the score's thresholds and penalties (stages/quality/score.py), and a second segmenter."""
+
+    cross_segmenter: str = ""  # a segmenter spec whose mask is compared with the part mask; "" = none
+    options: dict[str, Any] = field(default_factory=dict)  # none are taken: every [quality] key is named
+
+
+@dataclass
 class RunConfig:
     run: RunSection = field(default_factory=RunSection)
     detector: DetectorSection = field(default_factory=DetectorSection)
     segmenter: SegmenterSection = field(default_factory=SegmenterSection)
     grounding: GroundingSection = field(default_factory=GroundingSection)
     grasp: GraspSection = field(default_factory=GraspSection)
+    quality: QualitySection = field(default_factory=QualitySection)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -72,7 +84,9 @@ _SECTIONS = {f.name: f for f in fields(RunConfig)}
 _OPEN_SECTIONS = {"detector", "segmenter", "grounding", "grasp"}  # unknown keys become backend options
 _GRASP_OFF = ("none", "off", "")
 # The checked range of every numeric key of the fixed sections, and the mode's values.
-_RANGES: dict[tuple[str, str], tuple[int, int]] = {
+_RANGES: dict[tuple[str, str], tuple[float, float]] = {
+    ("segmenter", "max_part_iou"): (0.05, 1.0),
+    **{("quality", k): v for k, v in QUALITY_RANGES.items()},
     ("run", "workers"): (1, 4096),
     ("run", "batch_size"): (1, 1_000_000),
     ("run", "limit"): (0, 2**62),  # 0 = all items
@@ -183,6 +197,8 @@ def with_absolute_paths(config: RunConfig, cwd: Path | None = None) -> RunConfig
     cwd = Path.cwd() if cwd is None else cwd
     for section in (config.detector, config.segmenter, config.grounding, config.grasp):
         section.backend = _absolute_arg(section.backend, cwd)
+    if config.quality.cross_segmenter:
+        config.quality.cross_segmenter = _absolute_arg(config.quality.cross_segmenter, cwd)
     store = config.grounding.options.get("store")
     if isinstance(store, str) and store and store != "none" and not Path(store).is_absolute():
         config.grounding.options["store"] = str((cwd / store).resolve())

@@ -9,7 +9,7 @@ import pyarrow as pa
 from schemas.manifest import MANIFEST_SCHEMA
 from schemas.status import Status
 
-STAGES = ("detect", "ground", "segment", "grasp")
+STAGES = ("detect", "ground", "segment", "grasp", "quality")
 
 BOX = pa.list_(pa.float32(), 4)  # x0, y0, x1, y1 in original image pixels
 
@@ -51,7 +51,28 @@ GRASP_STRUCT = pa.struct(
 
 STAGE_MS_STRUCT = pa.struct([pa.field(s, pa.float64()) for s in STAGES])
 BACKENDS_STRUCT = pa.struct(
-    [pa.field(n, pa.string()) for n in ("detector", "segmenter", "grounding", "grasp")]
+    [pa.field(n, pa.string()) for n in ("detector", "segmenter", "grounding", "grasp", "quality")]
+)
+
+# How suspicious a record's label is (stages/quality/score.py, docs/quality.md): score in [0, 1] (1 = nothing
+# suspicious, 0 = no mask), the raised flags, and the signals they come from (null where not measured).
+QUALITY_STRUCT = pa.struct(
+    [
+        pa.field("score", pa.float32()),
+        pa.field("flags", pa.list_(pa.string())),
+        pa.field("detection_score", pa.float32()),  # the object's detection score
+        pa.field("mask_score", pa.float32()),  # the segmenter's own score
+        pa.field("part_px", pa.int64()),  # part mask area (pixels)
+        pa.field("object_iou", pa.float32()),  # part mask / object mask IoU
+        pa.field("inside_share", pa.float32()),  # share of the part's pixels inside the object mask
+        pa.field("box_share", pa.float32()),  # part area / object-box area
+        pa.field("components", pa.int32()),  # 8-connected components of the part mask
+        pa.field("largest_share", pa.float32()),  # the largest component's share of the part
+        pa.field("part_round", pa.int16()),  # the re-prompt round that gave the part
+        pa.field("grasp_count", pa.int32()),
+        pa.field("best_grasp_score", pa.float32()),
+        pa.field("cross_iou", pa.float32()),  # IoU with the [quality] cross_segmenter's mask
+    ]
 )
 
 _M = {f.name: f for f in MANIFEST_SCHEMA}
@@ -94,6 +115,7 @@ RECORD_SCHEMA = pa.schema(
         pa.field("part_round", pa.int16()),  # re-prompt round that succeeded (0 = first answer), -1 none
         pa.field("mask", RLE_STRUCT),
         pa.field("mask_score", pa.float32()),
+        pa.field("object_mask", RLE_STRUCT),  # the whole object's mask (the segmenter's whole-object request)
         pa.field("grasps", pa.list_(GRASP_STRUCT)),
         pa.field("grasp_frame", pa.string()),  # world frame of the picks: extrinsics | table_plane | camera
         pa.field("world_from_camera", pa.list_(pa.float64(), 16)),  # row-major 4x4, or null
@@ -105,6 +127,7 @@ RECORD_SCHEMA = pa.schema(
         pa.field("stage_ms", STAGE_MS_STRUCT),
         pa.field("backends", BACKENDS_STRUCT),
         pa.field("backend_info", pa.string()),  # JSON: checkpoint paths/revisions, thresholds
+        pa.field("quality", QUALITY_STRUCT),  # written by the quality stage, after grasp
         pa.field("review", REVIEW_STRUCT),  # null until `oval import` writes a reviewed run
     ]
 )

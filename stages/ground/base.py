@@ -14,8 +14,8 @@ from stages.registry import Registry
 from storage.errors import ItemError
 
 # The paper's Table III ablations: the full loop, no re-prompting, and no LLM at all (the top detection
-# and the affordance word itself).
-MODES = ("full", "no_reprompt", "vlm_only")
+# and the affordance word itself); and the full loop without the whole-object check (stages/segment/stage.py).
+MODES = ("full", "no_reprompt", "vlm_only", "no_whole_object_check")
 
 
 @dataclass

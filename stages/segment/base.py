@@ -1,4 +1,9 @@
-"""The segmenter protocol: a part mask for "<object> <part>" inside the object's box, or no mask."""
+"""The segmenter protocol: a part mask for "<object> <part>" inside the object's box, or no mask.
+
+A request whose `part_name` is "" (OBJECT_PART) asks for the object itself: the segment stage asks it once
+per (item, chosen object), keeps the answer as the record's `object_mask`, and rejects a part mask that is
+really the whole object. Every segmenter, a plugin's too, must answer it (docs/vision.md).
+"""
 
 from __future__ import annotations
 
@@ -16,6 +21,9 @@ def part_phrase(object_name: str, part_name: str) -> str:
     return "a " + f"{object_name} {part_name}".replace(":", " ").strip()
 
 
+OBJECT_PART = ""  # the part name of a whole-object request
+
+
 @dataclass
 class PartRequest:
     image: np.ndarray  # HxWx3 uint8 RGB
@@ -25,11 +33,27 @@ class PartRequest:
     task: str
     row: Row
 
+    @property
+    def whole_object(self) -> bool:
+        """This request asks for the object itself, not one of its parts."""
+        return self.part_name == OBJECT_PART
+
 
 @dataclass
 class PartMask:
     mask: np.ndarray  # HxW bool, clipped to the object's box
     score: float
+
+
+def box_mask(shape: tuple[int, int], box: tuple[float, float, float, float]) -> np.ndarray:
+    """The (rounded-out) box as a HxW bool mask."""
+    return clip_to_box(np.ones(shape, dtype=bool), box)
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two bool masks (0 when both are empty)."""
+    union = int(np.logical_or(a, b).sum())
+    return int(np.logical_and(a, b).sum()) / union if union else 0.0
 
 
 def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
@@ -49,7 +73,8 @@ class Segmenter(Protocol):
     def setup(self) -> None: ...
 
     def segment(self, requests: list[PartRequest]) -> list[PartMask | None]:
-        """None (or an empty mask) means "no mask": the re-prompt loop then asks for another name."""
+        """None (or an empty mask) means "no mask": the re-prompt loop then asks for another name.
+        A request with `part_name == ""` asks for the whole object's mask."""
         ...
 
     def info(self) -> dict[str, Any]: ...

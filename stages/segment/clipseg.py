@@ -3,7 +3,8 @@
 CLIPSeg predicts at a fixed low resolution (352 px for the released model) for the whole input, so the
 object's box is cropped (with a margin) and segmented on its own: a part gets the model's full
 resolution. The heatmap is sigmoid(logits) resized to the crop, thresholded (`mask_threshold`, 0.4),
-pasted back and clipped to the object box. The prompt is VLPart's phrase ("a mug handle"). The mask
+pasted back and clipped to the object box. The prompt is VLPart's phrase ("a mug handle"; "a mug" for the
+whole-object request, whatever the text_template). The mask
 score is the mean probability inside the mask. Nothing above the threshold is "no mask".
 """
 
@@ -68,7 +69,7 @@ class ClipSegSegmenter(HFBackend):
 
     def prompt(self, req: PartRequest) -> str:
         t = self.opts["text_template"]
-        if t is None:
+        if t is None or req.whole_object:
             return part_phrase(req.object_name, req.part_name)
         return " ".join(t.format(object=req.object_name, part=req.part_name).replace(":", " ").split())
 

@@ -1,4 +1,7 @@
-"""`gt`: the part mask is the ground-truth region of the task (UMD label id, or AGD20K GT > 0)."""
+"""`gt`: the part mask is the ground-truth region of the task (UMD label id, or AGD20K GT > 0).
+
+The whole-object request gets label > 0 inside the box, or the box itself where the label map has no
+object pixels there."""
 
 from __future__ import annotations
 
@@ -6,7 +9,7 @@ from typing import Any
 
 from schemas.vocab import UMD_AFFORDANCE_IDS
 from stages.base import Resources
-from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box
+from stages.segment.base import SEGMENTERS, PartMask, PartRequest, box_mask, clip_to_box
 from storage.datafiles import load_label
 from storage.errors import InputError, SpecError
 
@@ -27,6 +30,10 @@ class GroundTruthSegmenter:
         for req in requests:
             path = req.row.get("label_path")
             label = load_label(path, req.image.shape[:2])
+            if req.whole_object:
+                mask = clip_to_box(label > 0, req.object_box)
+                out.append(PartMask(mask if mask.any() else box_mask(label.shape, req.object_box), 1.0))
+                continue
             if str(path).endswith(".mat"):
                 if req.task not in UMD_AFFORDANCE_IDS:
                     raise InputError(f"task {req.task!r} has no UMD label id (label file {path})")

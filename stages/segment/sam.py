@@ -7,6 +7,8 @@ its best box, clipped to the object, prompts SAM (one mask per box).
 No box, or an empty mask, is "no mask". Image embeddings are computed once per image and kept in a
 small LRU keyed by the image path, so the re-prompt loop's later rounds only run SAM's mask decoder.
 The mask score is the part box's detection score x SAM's predicted IoU.
+The whole-object request (part name "") prompts SAM with the object's box alone (no part detector); its
+score is SAM's predicted IoU.
 """
 
 from __future__ import annotations
@@ -165,7 +167,13 @@ class SamSegmenter(HFBackend):
     def segment(self, requests: list[PartRequest]) -> list[PartMask | None]:
         self._require_setup()
         out: list[PartMask | None] = [None] * len(requests)
-        found = self.part_boxes(requests)
+        parts = [i for i, r in enumerate(requests) if not r.whole_object]
+        found: list[tuple[np.ndarray, float] | None] = [
+            (np.asarray(r.object_box, dtype=np.float64), 1.0) if r.whole_object else None for r in requests
+        ]
+        if parts:
+            for i, hit in zip(parts, self.part_boxes([requests[i] for i in parts]), strict=True):
+                found[i] = hit
         by_image: dict[Any, list[int]] = {}
         images: dict[Any, np.ndarray] = {}
         for i, (req, hit) in enumerate(zip(requests, found, strict=True)):

@@ -2,6 +2,12 @@
 
 Rounds are batched: every row's next part name is segmented in one call to the segmenter; rows
 that got no mask ask the grounder for alternatives (up to `max_reprompts` rounds) and go again.
+
+The whole-object check: before the first round, the object itself is segmented once per (image, object,
+box) of the batch (the whole-object request, part name "") and kept as `object_mask`. A part mask whose
+IoU with it is >= `max_part_iou` is rejected like an empty mask ("whole object" in `part_reasons`); when
+every name gives the whole object, the first such mask is kept (some parts are the whole object).
+`mode = "no_whole_object_check"` keeps the object mask but rejects nothing.
 """
 
 from __future__ import annotations
@@ -9,11 +15,16 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from schemas.rle import encode_mask
 from schemas.status import Status
 from stages.base import Batch, Row, Stage
 from stages.ground.base import Grounder, GroundingError, PartChoice, check_mode, record_grounding_error
-from stages.segment.base import PartRequest, Segmenter, clip_to_box
+from stages.segment.base import OBJECT_PART, PartRequest, Segmenter, clip_to_box, mask_iou
+
+REPROMPT_MODES = ("full", "no_whole_object_check")  # the modes that re-prompt
+DEFAULT_MAX_PART_IOU = 0.85
 from storage.datafiles import load_rgb
 
 
@@ -24,30 +35,38 @@ class _PartSearch:
     reason: str = ""
     round: int = 0
     done: bool = False
+    object_mask: np.ndarray | None = None
+    whole: tuple | None = None  # the first whole-object mask: (name, reason, round, mask, score)
 
 
 class SegmentStage(Stage):
     name = "segment"
     reads = ("task", "rgb_path", "object_label", "object_box", "parts_tried", "part_reasons", "prompt_keys")
     writes = ("part", "part_reason", "parts_tried", "part_reasons", "part_round", "mask", "mask_score",
-              "prompt_keys", "llm_raw")
+              "object_mask", "prompt_keys", "llm_raw")
 
-    def __init__(self, segmenter: Segmenter, grounder: Grounder | None, mode: str = "full", max_reprompts: int = 2):
+    def __init__(self, segmenter: Segmenter, grounder: Grounder | None, mode: str = "full", max_reprompts: int = 2,
+                 max_part_iou: float = DEFAULT_MAX_PART_IOU):
         check_mode(mode, grounder)
         if max_reprompts < 0:
             raise ValueError("[grounding] max_reprompts must be >= 0")
+        if not 0.0 < max_part_iou <= 1.0:
+            raise ValueError(f"[segmenter] max_part_iou must be in (0, 1], got {max_part_iou!r}")
+        self.max_part_iou = float(max_part_iou)
+        self.check_whole = mode != "no_whole_object_check"
         self.segmenter = segmenter
         self.resources = segmenter.resources
         self.grounder = grounder
         self.mode = mode
-        self.max_reprompts = max_reprompts if mode == "full" else 0
+        self.max_reprompts = max_reprompts if mode in REPROMPT_MODES else 0
         self._info: dict = {}
 
     def setup(self) -> None:
         self.segmenter.setup()
         if self.grounder is not None:
             self.grounder.setup()
-        self._info = {"segmenter": self.segmenter.info(), "max_reprompts": self.max_reprompts}
+        self._info = {"segmenter": self.segmenter.info(), "max_reprompts": self.max_reprompts,
+                      "max_part_iou": self.max_part_iou if self.check_whole else None}
 
     def info(self) -> dict:
         return self._info
@@ -89,8 +108,42 @@ class SegmentStage(Stage):
         if not search.done and not search.queue:
             search.done = True
 
+    def _image(self, images: dict[str, np.ndarray], path: str) -> np.ndarray:
+        if path not in images:
+            images[path] = load_rgb(path)
+        return images[path]
+
+    def _object_masks(self, searches: list[_PartSearch], images: dict[str, np.ndarray]) -> None:
+        """One whole-object request per (image, object, box) of the batch; each row keeps its object's mask."""
+        keys: dict[tuple, list[_PartSearch]] = {}
+        for s in searches:
+            row = s.row
+            if s.done or row.get("object_box") is None:
+                continue
+            keys.setdefault((row["rgb_path"], row["object_label"], tuple(row["object_box"])), []).append(s)
+        if not keys:
+            return
+        requests = []
+        for (path, label, box), group in keys.items():
+            requests.append(PartRequest(self._image(images, path), label or "", OBJECT_PART, box,
+                                        group[0].row["task"], group[0].row))
+        for req, res, group in zip(requests, self.segmenter.segment(requests), keys.values(), strict=True):
+            mask = None if res is None else clip_to_box(res.mask, req.object_box)
+            if mask is None or not mask.any():
+                continue
+            rle = encode_mask(mask)
+            for s in group:
+                s.object_mask, s.row["object_mask"] = mask, rle
+
+    def _is_whole(self, s: _PartSearch, mask: np.ndarray) -> float | None:
+        """The part mask's IoU with the object mask when the check rejects it, else None."""
+        if not self.check_whole or s.object_mask is None:
+            return None
+        iou = mask_iou(mask, s.object_mask)
+        return iou if iou >= self.max_part_iou else None
+
     def process(self, rows: Batch) -> None:
-        images: dict[str, object] = {}
+        images: dict[str, np.ndarray] = {}
         searches = []
         if self.mode != "vlm_only":
             self.grounder.prefetch([("choose_part", (r["task"], r["object_label"])) for r in rows])
@@ -101,12 +154,12 @@ class SegmentStage(Stage):
             if not search.done and not search.queue:
                 search.done = True
             searches.append(search)
+        self._object_masks(searches, images)
         while active := [s for s in searches if not s.done]:
             requests = []
             for s in active:
                 path = s.row["rgb_path"]
-                if path not in images:
-                    images[path] = load_rgb(path)
+                self._image(images, path)
                 name = s.queue.pop(0)
                 s.row["parts_tried"].append(name)
                 s.row["part_reasons"].append(s.reason)
@@ -115,7 +168,14 @@ class SegmentStage(Stage):
             results = self.segmenter.segment(requests)
             for s, req, res in zip(active, requests, results, strict=True):
                 mask = None if res is None else clip_to_box(res.mask, req.object_box)
-                if mask is not None and mask.any():
+                whole = self._is_whole(s, mask) if mask is not None and mask.any() else None
+                if whole is not None:
+                    if s.whole is None:
+                        s.whole = (req.part_name, s.reason, s.round, mask, float(res.score))
+                    s.row["part_reasons"][-1] = f"whole object (IoU {whole:.2f} with the object mask)"
+                    if not s.queue:
+                        self._next_round(s)
+                elif mask is not None and mask.any():
                     row = s.row
                     row["part"], row["part_reason"], row["part_round"] = req.part_name, s.reason, s.round
                     row["mask"], row["mask_score"] = encode_mask(mask), float(res.score)
@@ -124,6 +184,11 @@ class SegmentStage(Stage):
                     self._next_round(s)
         for s in searches:
             row = s.row
+            if row["status"] == Status.PENDING.value and row["mask"] is None and s.whole is not None:
+                # Every name gave the whole object: keep the first (quality flags it whole_object).
+                name, reason, rnd, mask, score = s.whole
+                row["part"], row["part_reason"], row["part_round"] = name, reason, rnd
+                row["mask"], row["mask_score"] = encode_mask(mask), score
             if row["status"] == Status.PENDING.value and row["mask"] is None:
                 row["status"] = Status.NO_PART.value
                 row["error"] = f"no mask for any part name tried: {row['parts_tried']}"

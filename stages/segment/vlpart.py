@@ -24,7 +24,10 @@ class VLPartSegmenter(VLPartModel):
     def segment(self, requests: list[PartRequest]) -> list[PartMask | None]:
         out: list[PartMask | None] = []
         for req in requests:
-            name = f"{req.object_name}:{req.part_name}" if req.object_name else req.part_name
+            if req.whole_object:
+                name = req.object_name  # the whole-object request: the object's own name
+            else:
+                name = f"{req.object_name}:{req.part_name}" if req.object_name else req.part_name
             pred = self.predict(req.image, [name])
             if len(pred) == 0 or not pred.has("pred_masks"):
                 out.append(None)

@@ -232,7 +232,9 @@ class LLMServer:
 
 class NameSegmenter:
     """A segmenter that finds a mask only for the part names it knows (the re-prompt loop's test double):
-    `known` maps (object, part) -> True; everything else gives no mask. Records every name it was asked."""
+    `known` maps (object, part) -> True; everything else gives no mask. Records every part name it was asked
+(`asked`); a whole-object request (part name "") is recorded apart (`objects_asked`) and gets no mask, so
+the whole-object check has nothing to compare with."""
 
     spec = "names"
 
@@ -242,6 +244,7 @@ class NameSegmenter:
         self.known = set(known)
         self.resources = Resources()
         self.asked: list[tuple[str, str]] = []
+        self.objects_asked: list[str] = []
 
     def setup(self) -> None:
         pass
@@ -253,6 +256,10 @@ class NameSegmenter:
 
         out = []
         for req in requests:
+            if req.part_name == "":
+                self.objects_asked.append(req.object_name)
+                out.append(None)
+                continue
             self.asked.append((req.object_name, req.part_name))
             if (req.object_name, req.part_name) in self.known:
                 mask = np.zeros(req.image.shape[:2], dtype=bool)

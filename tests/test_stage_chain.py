@@ -39,8 +39,9 @@ def test_records_table_rejects_an_unknown_key_by_name():
 def test_the_chain_is_the_schemas_stages_and_backends():
     assert tuple(d.name for d in CHAIN) == STAGES
     cfg = load_config(None, OFFLINE)
-    assert stage_names(cfg) == ["detect", "ground", "segment", "grasp"]
-    assert stage_names(load_config(None, {**OFFLINE, "grasp": {"backend": "none"}})) == ["detect", "ground", "segment"]
+    assert stage_names(cfg) == ["detect", "ground", "segment", "grasp", "quality"]
+    assert stage_names(load_config(None, {**OFFLINE, "grasp": {"backend": "none"}})) == ["detect", "ground", "segment",
+                                                                                        "quality"]
     assert list(backend_specs(cfg)) == BACKENDS_STRUCT.names
     assert backend_specs(cfg)["grounding"] == "table:builtin" and backend_specs(cfg)["grasp"] == "antipodal"
 

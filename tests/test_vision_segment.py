@@ -236,3 +236,35 @@ def test_sam_part_detector_inherits_the_run_detectors_options(models):
     assert own.part_detector.threshold == 0.5  # an explicit part_detector does not inherit
     # the other segmenters are built with the run context too (their factories do not take it)
     SEGMENTERS.create(f"clipseg:{models['clipseg']}", **run)
+
+
+# -- the whole-object request (part name "") --------------------------------------------------------------
+
+
+def test_sam_whole_object_request_is_the_box_prompt_alone(models):
+    seg = SEGMENTERS.create(f"sam:{models['sam']}", context=run_ctx(f"owlv2:{models['owlv2-eager']}"),
+                            mask_threshold=-1e9)
+    seg.setup()
+    asked = []
+    detect = seg.part_detector.detect
+    seg.part_detector.detect = lambda reqs: asked.extend(reqs) or detect(reqs)
+    h, w = 48, 90
+    img = _image(h, w)
+    box = (10.5, 4.0, 61.2, 40.0)
+    whole, _ = seg.segment([_req(img, box, part=""), _req(img, box)])
+    assert len(asked) == 1  # only the part request went to the part detector
+    assert isinstance(whole, PartMask) and whole.mask.any()
+    np.testing.assert_array_equal(whole.mask, _box_mask((h, w), box))  # all-on logits, clipped to the box
+    assert 0.0 <= whole.score <= 1.0
+
+
+def test_text_segmenters_ask_for_the_object_by_its_name(models):
+    from stages.segment.base import part_phrase
+
+    seg = SEGMENTERS.create(f"clipseg:{models['clipseg']}", text_template="{object} {part} of it")
+    img = _image(20, 20)
+    assert seg.prompt(_req(img, (0, 0, 10, 10), part="")) == "a mug"  # the template is for parts
+    assert seg.prompt(_req(img, (0, 0, 10, 10))) == "mug handle of it"
+    assert part_phrase("mug", "") == "a mug"  # sam3's and vlpart's text
+    out = SEGMENTERS.create(f"clipseg:{models['clipseg-all']}").segment([_req(img, (2, 3, 12, 15), part="")])
+    np.testing.assert_array_equal(out[0].mask, _box_mask((20, 20), (2, 3, 12, 15)))

@@ -1,9 +1,9 @@
 """`sam3:<hub id or path>`: SAM 3 text-prompted concept masks (transformers' Sam3Model).
 
-The part phrase ("a mug handle"; "a mug" for the whole-object request) prompts the whole image; every instance mask is clipped to the
-object's box and the highest-scoring one with pixels left is the part. Needs a transformers with
-Sam3Model and a working torchvision (SAM 3's model and post-processing import it): without them the
-spec fails at construction with what to install, before any data is read.
+The part phrase ("a mug handle"; "a mug" for the whole-object request) prompts the whole image; every
+instance mask is clipped to the object's box and the highest-scoring one with pixels left is the part.
+Needs a transformers with Sam3Model and a working torchvision (SAM 3's model and post-processing import
+it): without them the spec fails at construction with what to install, before any data is read.
 """
 
 from __future__ import annotations

@@ -22,10 +22,10 @@ from schemas.status import Status
 from stages.base import Batch, Row, Stage
 from stages.ground.base import Grounder, GroundingError, PartChoice, check_mode, record_grounding_error
 from stages.segment.base import OBJECT_PART, PartRequest, Segmenter, clip_to_box, mask_iou
+from storage.datafiles import load_rgb
 
 REPROMPT_MODES = ("full", "no_whole_object_check")  # the modes that re-prompt
 DEFAULT_MAX_PART_IOU = 0.85
-from storage.datafiles import load_rgb
 
 
 @dataclass

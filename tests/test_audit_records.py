@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from cache.store import PromptStore, make_request, new_entry
-from schemas.record import new_record, records_table
+from schemas.record import QUALITY_STRUCT, new_record, records_table
 from schemas.rle import decode_mask, encode_mask
 from storage.errors import RunError
 from storage.run_folder import load_run_json
@@ -241,11 +241,12 @@ def with_quality(out: Path) -> list[dict[str, Any]]:
     rows = table.to_pylist()
     for i, rec in enumerate(rows):
         rec["quality"] = {"score": round(((i * 7) % len(rows)) / len(rows), 4), "flags": FLAG_CYCLE[i % 5]}
-    quality = pa.array(
-        [r["quality"] for r in rows],
-        pa.struct([pa.field("score", pa.float32()), pa.field("flags", pa.list_(pa.string()))]),
-    )
+    quality = pa.array([r["quality"] for r in rows], QUALITY_STRUCT)  # the signals stay null
     for shard in (out / "records").glob("*.parquet"):
         shard.unlink()
-    pq.write_table(table.append_column("quality", quality), out / "records" / "shard-q.parquet")
+    if "quality" in table.column_names:  # the record schema has the column (null until the quality stage)
+        table = table.set_column(table.column_names.index("quality"), "quality", quality)
+    else:
+        table = table.append_column("quality", quality)
+    pq.write_table(table, out / "records" / "shard-q.parquet")
     return rows

@@ -110,7 +110,8 @@ RECORD_SCHEMA = pa.schema(
         pa.field("object_reason", pa.string()),
         pa.field("part", pa.string()),  # the part name that segmented
         pa.field("part_reason", pa.string()),  # the reason given for `part`
-        pa.field("parts_tried", pa.list_(pa.string())),  # in order; the last is `part` on success
+        # in order; the last is `part` on success, unless every name gave the whole object (then the first is)
+        pa.field("parts_tried", pa.list_(pa.string())),
         pa.field("part_reasons", pa.list_(pa.string())),  # one per name tried
         pa.field("part_round", pa.int16()),  # re-prompt round that succeeded (0 = first answer), -1 none
         pa.field("mask", RLE_STRUCT),

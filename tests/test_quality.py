@@ -128,6 +128,14 @@ def test_the_ablation_keeps_a_whole_object_part_and_the_threshold_is_configurabl
         SegmentStage(seg, Names([], []), "full", max_part_iou=0.0)
 
 
+def test_a_name_blind_segmenter_is_not_reprompted_for_a_whole_object_part(tmp_path):
+    seg = ByName({"": _object(), "body": _object(), "handle": _part()})
+    seg.name_blind = True  # as gt: the name does not change the mask
+    (row,) = SegmentStage(seg, Names(["body"], [["handle"]]), "full")([_row(tmp_path)])
+    assert row["part"] == "body" and row["parts_tried"] == ["body"] and row["object_mask"] is not None
+    assert SEGMENTERS.create("gt").name_blind
+
+
 def test_gt_whole_object_is_the_labelled_object_or_the_box(tmp_path):
     _, manifest = make_umd(tmp_path, scenes=1)
     item = read_manifest(manifest).to_pylist()[0]

@@ -69,6 +69,9 @@ def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.
 class Segmenter(Protocol):
     spec: str
     resources: Resources
+    # Optional (read with getattr, default False): True for a segmenter whose mask does not depend on the
+    # part name (gt). Another name cannot give another mask, so the whole-object check rejects nothing there.
+    name_blind: bool
 
     def setup(self) -> None: ...
 

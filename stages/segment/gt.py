@@ -18,6 +18,7 @@ class GroundTruthSegmenter:
     """Ignores the part name: the annotation is the answer. Used to export dataset labels as records."""
 
     resources = Resources(num_cpus=0.25, batch_size=32)
+    name_blind = True  # the whole-object check cannot re-prompt its way to another mask
 
     def __init__(self, spec: str = "gt"):
         self.spec = spec

@@ -7,7 +7,8 @@ The whole-object check: before the first round, the object itself is segmented o
 box) of the batch (the whole-object request, part name "") and kept as `object_mask`. A part mask whose
 IoU with it is >= `max_part_iou` is rejected like an empty mask ("whole object" in `part_reasons`); when
 every name gives the whole object, the first such mask is kept (some parts are the whole object).
-`mode = "no_whole_object_check"` keeps the object mask but rejects nothing.
+`mode = "no_whole_object_check"` keeps the object mask but rejects nothing; neither does a segmenter whose
+mask does not depend on the part name (`name_blind`, e.g. gt), since no other name could change it.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ class SegmentStage(Stage):
         if not 0.0 < max_part_iou <= 1.0:
             raise ValueError(f"[segmenter] max_part_iou must be in (0, 1], got {max_part_iou!r}")
         self.max_part_iou = float(max_part_iou)
-        self.check_whole = mode != "no_whole_object_check"
+        self.check_whole = mode != "no_whole_object_check" and not getattr(segmenter, "name_blind", False)
         self.segmenter = segmenter
         self.resources = segmenter.resources
         self.grounder = grounder

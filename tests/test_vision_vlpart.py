@@ -164,3 +164,13 @@ def test_vlpart_detector_labels_instances_with_the_item_names(fake_vlpart):
     assert out[0].labels == ["mug", "knife"]
     np.testing.assert_allclose(out[0].boxes, [[0, 0, 20, 20], [10, 10, 30, 30]])
     assert len(out[1]) == 0
+
+
+def test_vlpart_whole_object_request_uses_the_objects_name(fake_vlpart):
+    from stages.segment.vlpart import VLPartSegmenter
+
+    seg = VLPartSegmenter(fake_vlpart.split(":", 1)[1], threshold=0.4, device="cpu")
+    img = np.zeros((60, 80, 3), np.uint8)
+    out = seg.segment([PartRequest(img, "mug", "", (0, 0, 40, 40), "grasp", {})])
+    assert _TextEncoder.texts == ["a mug"]  # the object's own name, not "a mug "
+    assert out[0] is not None and out[0].mask.sum() == 400

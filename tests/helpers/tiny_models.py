@@ -216,12 +216,13 @@ def build_clipseg(
 
     path = Path(out_dir) / name
     path.mkdir(parents=True, exist_ok=True)
-    tok, vocab_size = _clip_tokenizer(path, max_length=16)
+    # 32 text positions: the re-prompt loop's alternative names ("a shovel scoop interior") fit
+    tok, vocab_size = _clip_tokenizer(path, max_length=32)
     torch.manual_seed(seed)
     cfg = CLIPSegConfig(
         text_config=dict(
             vocab_size=vocab_size, hidden_size=32, intermediate_size=37, num_hidden_layers=2,
-            num_attention_heads=4, max_position_embeddings=16,
+            num_attention_heads=4, max_position_embeddings=32,
             bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id,
         ),
         vision_config=dict(

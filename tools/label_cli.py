@@ -49,7 +49,8 @@ def label_command(
     detector: Annotated[str | None, typer.Option(help="Detector spec: gt, owlv2:ID, grounding-dino:ID.")] = None,
     segmenter: Annotated[str | None, typer.Option(help="Segmenter spec, e.g. gt, sam:facebook/sam-vit-base.")] = None,
     grounding: Annotated[str | None, typer.Option(help="table:builtin, table:F.toml or openai:MODEL.")] = None,
-    mode: Annotated[str | None, typer.Option(help="Grounding mode: full | no_reprompt | vlm_only.")] = None,
+    mode: Annotated[str | None, typer.Option(
+        help="Grounding mode: full | no_reprompt | vlm_only | no_whole_object_check.")] = None,
     max_reprompts: Annotated[int | None, typer.Option(help="Re-prompt rounds when a part gives no mask.")] = None,
     grasp: Annotated[str | None, typer.Option(help="Grasp planner: antipodal | none.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,

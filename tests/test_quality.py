@@ -75,6 +75,9 @@ class Names:
     def prefetch(self, calls):
         pass
 
+    def info(self):
+        return {}
+
     def choose_part(self, task, object_name):
         return PartChoice(list(self.first), "first")
 

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from manifests.errors import ManifestError
 from schemas.manifest import MANIFEST_SCHEMA, REQUIRED_COLUMNS
 from storage.atomic import atomic_write
+from storage.keys import digests, repeated
 
 _LIST_COLUMNS = ("objects", "tasks", "intrinsics")
 
@@ -137,8 +140,10 @@ def _check_names(where: str, tasks: list[str | None], objects: list[str | None] 
         seen[key] = task  # type: ignore[assignment]
 
 
-def validate(table: pa.Table, path: Path | str) -> pa.Table:
-    """Cast to the manifest schema; check required columns, empty tasks and duplicate item ids."""
+def validate(table: pa.Table, path: Path | str, first_row: int = 1) -> pa.Table:
+    """Cast to the manifest schema; check required columns, empty tasks and duplicate item ids.
+
+    `first_row` is the file row of the table's first row (a batch of a scanned manifest)."""
     missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
     if missing:
         raise ManifestError(f"{path}: missing required column(s) {missing}")
@@ -155,7 +160,7 @@ def validate(table: pa.Table, path: Path | str) -> pa.Table:
     ids = table.column("item_id").to_pylist()
     columns = (ids, table.column("rgb_path").to_pylist(), table.column("tasks").to_pylist(),
                table.column("objects").to_pylist())
-    for row, (item_id, rgb, tasks, objects) in enumerate(zip(*columns, strict=True), start=1):
+    for row, (item_id, rgb, tasks, objects) in enumerate(zip(*columns, strict=True), start=first_row):
         if not item_id or not item_id.strip():
             raise ManifestError(f"{path}: row {row}: empty item_id")
         if not rgb or not rgb.strip():
@@ -168,7 +173,7 @@ def validate(table: pa.Table, path: Path | str) -> pa.Table:
     dupes = [i for i, c in Counter(ids).items() if c > 1]
     if dupes:
         first = dupes[0]
-        rows = [n for n, i in enumerate(ids, start=1) if i == first]
+        rows = [n for n, i in enumerate(ids, start=first_row) if i == first]
         raise ManifestError(
             f"{path}: {len(dupes)} duplicate item_id(s), e.g. {first!r} at rows {rows[:5]}"
         )
@@ -194,6 +199,60 @@ def read_manifest(path: str | Path) -> pa.Table:
     if len(table) == 0:
         raise ManifestError(f"{p}: the manifest is empty")
     return _resolve_paths(table, p.parent)
+
+
+def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table]:
+    """The manifest of `read_manifest` in validated, path-resolved batches of up to `batch_rows` rows, so that
+    a reader's memory does not grow with the manifest: a Parquet manifest is read a batch at a time (CSV
+    and JSONL are parsed whole, then cut). A duplicate item id across batches is found from 16-byte
+    digests of the ids seen (storage/keys.py) and raised after the last batch: consume the whole scan
+    before acting on it."""
+    p = Path(path)
+    if p.suffix.lower() != ".parquet":
+        table = read_manifest(p)
+        for start in range(0, len(table), batch_rows):
+            yield table.slice(start, batch_rows)
+        return
+    if not p.is_file():
+        raise ManifestError(f"manifest not found: {p}")
+    try:
+        reader = pq.ParquetFile(p)
+        batches = reader.iter_batches(batch_size=batch_rows)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+    seen: list[np.ndarray] = []
+    row = 1
+    while True:
+        try:
+            batch = next(batches, None)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+        if batch is None:
+            break
+        if batch.num_rows == 0:
+            continue
+        table = validate(pa.Table.from_batches([batch]), p, first_row=row)
+        seen.append(digests(table.column("item_id").to_pylist()))
+        row += table.num_rows
+        yield _resolve_paths(table, p.parent)
+    if row == 1:
+        raise ManifestError(f"{p}: the manifest is empty")
+    if len(seen) > 1 and len(repeated(np.concatenate(seen))):
+        _raise_duplicate(p, batch_rows)
+
+
+def _raise_duplicate(path: Path, batch_rows: int) -> None:
+    """Name an item id that two rows of a scanned manifest share (the rare path: a second scan)."""
+    rows: dict[str, list[int]] = {}
+    n = 0
+    for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_rows, columns=["item_id"]):
+        for item_id in batch.column(0).to_pylist():
+            n += 1
+            rows.setdefault(item_id, []).append(n)
+    dupes = {i: r for i, r in rows.items() if len(r) > 1}
+    if dupes:
+        first, at = next(iter(dupes.items()))
+        raise ManifestError(f"{path}: {len(dupes)} duplicate item_id(s), e.g. {first!r} at rows {at[:5]}")
 
 
 def _resolve_paths(table: pa.Table, base: Path) -> pa.Table:

@@ -6,9 +6,11 @@ from collections.abc import Callable, Sequence
 
 import pyarrow as pa
 
+from pipeline.records import finalize
 from schemas.record import records_table
 from stages.base import Stage
 from storage.errors import SpecError
+from storage.run_folder import write_shard
 
 
 class StageActor:
@@ -18,11 +20,12 @@ class StageActor:
     saves a round trip through the object store and lets them share the decoded-file cache.
     """
 
-    def __init__(self, builds: Sequence[Callable[[], Stage]]):
+    def __init__(self, builds: Sequence[Callable[[], Stage]], write_to: str | None = None):
         # A backend that cannot be built or loaded (a missing checkpoint) is a usage error: kept and raised
         # from the first batch, so that it reaches the driver as the SpecError it is. Raised here, in the
         # actor's creation, Ray would report only the actor's death, with the cause as text.
         self.load_error: SpecError | None = None
+        self.write_to = write_to  # the run folder, when this is the last group: it writes its shards
         self.stages: list[Stage] = []
         try:
             self.stages = [build() for build in builds]
@@ -37,7 +40,22 @@ class StageActor:
         rows = batch.to_pylist()
         for stage in self.stages:
             rows = stage(rows)
-        return records_table(rows)
+        table = records_table(rows)
+        if self.write_to is None:
+            return table
+        return write_records(self.write_to, table)
+
+
+WRITTEN_SCHEMA = pa.schema([("shard", pa.string()), ("records", pa.int64())])
+
+
+def write_records(out: str, table: pa.Table) -> pa.Table:
+    """Finish a batch's records and write them as one shard, named by their keys (a retried batch
+    replaces its shard); what goes back to the driver is the shard's name and its record count."""
+    if not len(table):
+        return WRITTEN_SCHEMA.empty_table()
+    path = write_shard(out, finalize(table), keyed=True)
+    return pa.table({"shard": [path.name], "records": [len(table)]}, schema=WRITTEN_SCHEMA)
 
 
 def named_actor_class(stage_names: Sequence[str]) -> type:

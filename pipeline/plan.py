@@ -1,4 +1,5 @@
-"""The Ray Data plan: manifest blocks -> one actor pool per stage -> record batches for the writer."""
+"""The Ray Data plan: the run's part files (pipeline/todo.py) -> one actor pool per stage group, the last of
+which writes each batch's shard -> (shard name, record count) rows for the driver's progress bar."""
 
 from __future__ import annotations
 
@@ -12,13 +13,9 @@ import ray
 from pipeline.actors import named_actor_class
 from pipeline.build import build_stage, section_of, stage_names
 from pipeline.config import RunConfig
+from pipeline.todo import Todo, read_part
 from stages.base import Resources
 from stages.ground.base import Grounder
-
-
-def manifest_blocks(items: pa.Table, rows_per_block: int) -> list[pa.Table]:
-    """Explicit blocks: Ray Data's default of one block per row is slow for small rows."""
-    return [items.slice(i, rows_per_block) for i in range(0, len(items), rows_per_block)]
 
 
 def stage_groups(
@@ -46,7 +43,7 @@ def group_resources(group: list[str], resources: dict[str, Resources]) -> Resour
 
 
 def build_dataset(
-    items: pa.Table,
+    todo: Todo,
     config: RunConfig,
     out: Path,
     resources: dict[str, Resources],
@@ -56,13 +53,18 @@ def build_dataset(
     # A stage's own exception (a SpecError from a backend that cannot load) reaches the driver as itself,
     # not as Ray Data's UserCodeException that has lost it.
     ray.data.DataContext.get_current().raise_original_map_exception = True
-    ds = ray.data.from_arrow(manifest_blocks(items, config.run.batch_size))
+    # One block per part file, read by a worker (no CPU reserved: it is I/O, and the stage actors hold
+    # the CPUs); the driver holds only the part paths.
+    ds = ray.data.from_items([{"part": p} for p in todo.parts], override_num_blocks=len(todo.parts))
+    ds = ds.map_batches(read_part, batch_format="numpy", batch_size=None, num_cpus=0)
     own_batch = frozenset(n for n in stage_names(config) if "batch_size" in section_of(config, n).options)
-    for group in stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages, own_batch):
+    groups = stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages, own_batch)
+    for i, group in enumerate(groups):
         res = group_resources(group, resources)
+        writes = str(out) if i == len(groups) - 1 else None  # the last group writes the shards
         ds = ds.map_batches(
             named_actor_class(group),
-            fn_constructor_args=([partial(build_stage, name, config, out, grounder) for name in group],),
+            fn_constructor_args=([partial(build_stage, name, config, out, grounder) for name in group], writes),
             batch_format="pyarrow",
             batch_size=res.batch_size,
             compute=ray.data.ActorPoolStrategy(min_size=1, max_size=config.run.workers),
@@ -72,5 +74,6 @@ def build_dataset(
     return ds
 
 
-def record_batches(ds: ray.data.Dataset) -> Iterator[pa.Table]:
+def written_shards(ds: ray.data.Dataset) -> Iterator[pa.Table]:
+    """(shard, records) rows, one per shard the last stage group wrote: never the records themselves."""
     yield from ds.iter_batches(batch_format="pyarrow", batch_size=None)

@@ -1,9 +1,10 @@
 """`oval label`: the whole run from a manifest to records, resumable after any kill.
 
 `label` checks what it can before Ray starts (OUT, the manifest, the backends, --resume's backends), takes
-OUT's lock, then runs the steps: clear temp shards and find what is left to do -> start or join Ray ->
-start the run's grounder actor -> stream the Ray Data plan's record batches into shards under a progress
-bar -> stop the grounder -> write run.json from the records on disk (pipeline/summary.py).
+OUT's lock, then runs the steps: clear temp shards and write what is left to do as part files
+(pipeline/todo.py) -> start or join Ray -> start the run's grounder actor -> run the Ray Data plan, whose
+last stage group writes the shards, under a progress bar -> stop the grounder -> write run.json from the
+records on disk (pipeline/summary.py). The driver never holds the manifest as rows nor any record.
 """
 
 from __future__ import annotations
@@ -17,17 +18,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import pyarrow as pa
-
-from manifests.io import read_manifest
 from pipeline.build import backend_specs, grounder_options, run_context, uses_grounder, validate_backends
 from pipeline.config import RunConfig, redacted, with_absolute_paths
 from pipeline.progress import record_bar
-from pipeline.records import finalize
 from pipeline.summary import RunReport, run_summary
+from pipeline.todo import Todo, clear_todo, count_manifest, write_todo
 from stages.base import Resources
 from stages.ground.base import Grounder
 from storage.errors import RunError, SpecError
+from storage.keys import KeySet
 from storage.run_folder import (
     LOCK_FILE,
     RunFolder,
@@ -35,8 +34,7 @@ from storage.run_folder import (
     load_run_json,
     quarantine_bad_shards,
     write_run_json,
-    write_shard,
-    written_keys,
+    written_key_set,
 )
 
 
@@ -57,23 +55,6 @@ def usage_error_in(exc: BaseException) -> BaseException | None:
             return e
         todo.extend(x for x in (getattr(e, "cause", None), e.__cause__, e.__context__) if isinstance(x, BaseException))
     return None
-
-
-def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
-    """The manifest rows that still have tasks without a record, with only those tasks."""
-    if not done:
-        return items
-    keep, tasks = [], []
-    for i, (item_id, item_tasks) in enumerate(
-        zip(items.column("item_id").to_pylist(), items.column("tasks").to_pylist(), strict=True)
-    ):
-        todo = [t for t in item_tasks if (item_id, t) not in done]
-        if todo:
-            keep.append(i)
-            tasks.append(todo)
-    table = items.take(pa.array(keep, pa.int64()))
-    idx = table.schema.get_field_index("tasks")
-    return table.set_column(idx, "tasks", pa.array(tasks, type=table.schema.field("tasks").type))
 
 
 def check_out_dir(out: Path, resume: bool) -> None:
@@ -121,7 +102,7 @@ class LabelRun:
     out: Path
     config: RunConfig
     resources: dict[str, Resources]  # per stage, from the built backends
-    todo: pa.Table  # the manifest rows (with only their tasks) that have no record yet
+    todo: Todo  # the part files of manifest rows (with only their tasks) that have no record yet
     show_progress: bool
     report: RunReport
 
@@ -137,9 +118,7 @@ def label(
     out = Path(out).resolve()
     config = with_absolute_paths(copy.deepcopy(config))
     check_out_dir(out, resume)
-    items = read_manifest(manifest_path)
-    if config.run.limit:
-        items = items.slice(0, config.run.limit)
+    rows = count_manifest(manifest_path, config.run.limit)
     resources = validate_backends(config, out)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
@@ -150,7 +129,7 @@ def label(
             out=out,
             config=config,
             resources=resources,
-            todo=items_to_label(out, items, resume),
+            todo=items_to_label(out, manifest_path, rows, config, resume),
             show_progress=config.run.progress if progress is None else progress,
             report=RunReport(
                 out=out,
@@ -161,15 +140,20 @@ def label(
             ),
         )
         run.report.clock.ready(start_ray(config))
-        with backend_errors_as_usage_errors(), run_grounder(run) as grounder:
-            write_records(run, grounder)
+        try:
+            with backend_errors_as_usage_errors(), run_grounder(run) as grounder:
+                write_records(run, grounder)
+        finally:
+            clear_todo(out)
         return finish(run)
 
 
-def items_to_label(out: Path, items: pa.Table, resume: bool) -> pa.Table:
-    """Clear a killed run's temp shards; the manifest rows (and tasks) without a record yet."""
+def items_to_label(out: Path, manifest: str | Path, rows: int, config: RunConfig, resume: bool) -> Todo:
+    """Clear a killed run's temp shards and parts; write the first `rows` manifest rows (and of each only
+    the tasks) without a record yet as the run's part files."""
     RunFolder(out).remove_temp_files()
-    return remaining_items(items, written_keys(out) if resume else set())
+    done = written_key_set(out) if resume else KeySet()
+    return write_todo(out, manifest, rows, done, config.run.batch_size, config.run.workers)
 
 
 def start_ray(config: RunConfig) -> float:
@@ -196,7 +180,7 @@ def backend_errors_as_usage_errors() -> Iterator[None]:
 def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
     """One grounder per run, in front of the prompt store: every worker asks it through a proxy. Yields that
     proxy (None when no stage grounds or nothing is left to do); its usage counters go into the report."""
-    if not (uses_grounder(run.config) and len(run.todo)):
+    if not (uses_grounder(run.config) and run.todo.items):
         yield None
         return
     from pipeline.grounder_actor import RemoteGrounder, start_grounder_actor, stop_grounder_actor
@@ -210,19 +194,18 @@ def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
 
 
 def write_records(run: LabelRun, grounder: Grounder | None) -> None:
-    """Stream the plan's record batches into shards under a progress bar, counting into the report."""
-    from pipeline.plan import build_dataset, record_batches
+    """Run the plan under a progress bar; its last stage group writes the shards and says how many records
+    each holds, which is all the driver counts."""
+    from pipeline.plan import build_dataset, written_shards
 
-    run.report.items_processed = len(run.todo)
-    total = sum(len(t) for t in run.todo.column("tasks").to_pylist())
-    with record_bar(total, run.show_progress) as advance:
-        if not len(run.todo):
+    run.report.items_processed = run.todo.items
+    with record_bar(run.todo.tasks, run.show_progress) as advance:
+        if not run.todo.items:
             return
-        for batch in record_batches(build_dataset(run.todo, run.config, run.out, run.resources, grounder)):
-            if len(batch):
-                write_shard(run.out, finalize(batch))
-                run.report.records_written += len(batch)
-                advance(len(batch))
+        for batch in written_shards(build_dataset(run.todo, run.config, run.out, run.resources, grounder)):
+            n = sum(batch.column("records").to_pylist())
+            run.report.records_written += n
+            advance(n)
 
 
 def finish(run: LabelRun) -> dict[str, Any]:

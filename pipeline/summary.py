@@ -12,11 +12,13 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
 import pyarrow.compute as pc
 
-from schemas.record import STAGES
+from schemas.record import RECORD_SCHEMA, STAGES
 from schemas.status import FAILED, Status
-from storage.run_folder import read_records
+from storage.keys import KeySet, digests
+from storage.run_folder import iter_shards
 
 _PACKAGES = ("oval-prompt", "ray", "pyarrow", "numpy", "torch", "transformers", "opencv-python-headless", "open3d")
 
@@ -48,25 +50,39 @@ def git_revision() -> str | None:
 
 
 def record_stats(out: Path) -> dict[str, Any]:
-    """Counts and per-stage times over every record of the run."""
-    table = read_records(out, ["item_id", "task", "object_label", "status", "stage_ms"], must_exist=False)
-    n = len(table)
-    stage_ms = table.column("stage_ms").combine_chunks() if n else None
-    per_stage = {}
-    for s in STAGES:
-        if stage_ms is None:
-            per_stage[s] = {"mean_ms": 0.0, "total_s": 0.0}
-            continue
-        col = pc.fill_null(stage_ms.field(s), 0.0)
-        total = pc.sum(col).as_py() or 0.0
-        per_stage[s] = {"mean_ms": round(total / n, 3), "total_s": round(total / 1000.0, 3)}
-    statuses = Counter(table.column("status").to_pylist())
+    """Counts and per-stage times over every record of the run, from a few columns of one shard at a time:
+    running counts, and the items as 16-byte digests of their ids (storage/keys.py), so that the memory
+    this takes does not grow with the records' contents."""
+    n = 0
+    statuses: Counter[str] = Counter()
+    tasks: Counter[str] = Counter()
+    objects: Counter[str] = Counter()
+    totals = dict.fromkeys(STAGES, 0.0)
+    items = []
+    for _, table in iter_shards(out, ["item_id", "task", "object_label", "status", "stage_ms"]):
+        n += len(table)
+        for col in ("item_id", "task", "object_label", "status"):
+            if col not in table.column_names:
+                table = table.append_column(col, pa.nulls(len(table), RECORD_SCHEMA.field(col).type))
+        for counter, col in ((statuses, "status"), (tasks, "task"), (objects, "object_label")):
+            counts = table.column(col).value_counts()
+            counter.update({str(v) if col == "object_label" else v: c
+                            for v, c in zip(counts.field("values").to_pylist(), counts.field("counts").to_pylist(),
+                                            strict=True)})
+        if "stage_ms" in table.column_names and len(table):
+            stage_ms = table.column("stage_ms").combine_chunks()
+            for s in STAGES:
+                if s in {f.name for f in stage_ms.type}:
+                    totals[s] += pc.sum(pc.fill_null(stage_ms.field(s), 0.0)).as_py() or 0.0
+        items.append(digests(table.column("item_id").to_pylist()))
+    per_stage = {s: {"mean_ms": round(totals[s] / n, 3) if n else 0.0, "total_s": round(totals[s] / 1000.0, 3)}
+                 for s in STAGES}
     return {
         "records": n,
-        "items": len(set(table.column("item_id").to_pylist())),
+        "items": len(KeySet(items)),
         "by_status": dict(sorted(statuses.items())),
-        "by_task": dict(sorted(Counter(table.column("task").to_pylist()).items())),
-        "by_object": dict(sorted(Counter(str(x) for x in table.column("object_label").to_pylist()).items())),
+        "by_task": dict(sorted(tasks.items())),
+        "by_object": dict(sorted(objects.items())),
         "stage_time": per_stage,
     }
 

@@ -7,16 +7,19 @@
       .lock                            held (flock) by the one `oval label` writing this folder
       prompt-store/                    the per-run prompt store, when the run keeps one there
       quarantine/                      shards `--resume` found unreadable, moved aside (their items relabelled)
+      .todo/part-<n>.parquet           the manifest rows this run labels, cut into blocks the workers read
+                                       (written by the driver before the plan starts, removed by the next run)
 
 Every reader of a run (pipeline resume, score, audit, export) goes through this module.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,12 +30,14 @@ import pyarrow.parquet as pq
 from schemas.record import RECORD_SCHEMA
 from storage.atomic import atomic_write, atomic_write_text, is_temp
 from storage.errors import RunError
+from storage.keys import KeySet, key_digests
 
 RECORDS_DIR = "records"
 RUN_JSON = "run.json"
 LOCK_FILE = ".lock"
 PROMPT_STORE_DIR = "prompt-store"
 QUARANTINE_DIR = "quarantine"
+TODO_DIR = ".todo"
 SHARD_PREFIX = "shard-"
 SHARD_GLOB = f"{SHARD_PREFIX}*.parquet"
 KEY_COLUMNS = ("item_id", "task")
@@ -68,6 +73,10 @@ class RunFolder:
     def quarantine(self) -> Path:
         return self.root / QUARANTINE_DIR
 
+    @property
+    def todo(self) -> Path:
+        return self.root / TODO_DIR
+
     def new_shard_path(self) -> Path:
         return self.records / f"{SHARD_PREFIX}{uuid.uuid4().hex}.parquet"
 
@@ -89,12 +98,22 @@ class RunFolder:
         return n
 
 
-def write_shard(out: str | Path, table: pa.Table) -> Path:
-    """One shard, whole on disk or absent."""
+def write_shard(out: str | Path, table: pa.Table, keyed: bool = False) -> Path:
+    """One shard, whole on disk or absent. With `keyed`, the shard's name is a digest of its (item_id,
+    task) keys, so a block written twice (a worker's task retried after its write) replaces its own
+    shard instead of adding its records again."""
     folder = RunFolder(out)
     folder.records.mkdir(parents=True, exist_ok=True)
     typed = table.cast(RECORD_SCHEMA)
-    return atomic_write(folder.new_shard_path(), lambda fh: pq.write_table(typed, fh))
+    path = folder.records / keyed_shard_name(typed) if keyed else folder.new_shard_path()
+    return atomic_write(path, lambda fh: pq.write_table(typed, fh))
+
+
+def keyed_shard_name(table: pa.Table) -> str:
+    digest = hashlib.blake2b(digest_size=16)
+    for item_id, task in zip(table.column("item_id").to_pylist(), table.column("task").to_pylist(), strict=True):
+        digest.update(f"{item_id}\x1f{task}\x1e".encode())
+    return f"{SHARD_PREFIX}{digest.hexdigest()}.parquet"
 
 
 def _null_column(name: str, n: int) -> pa.Array:
@@ -213,10 +232,23 @@ def read_records(
     return table
 
 
+def iter_shards(out: str | Path, columns: list[str] | None = None,
+                required: tuple[str, ...] = REQUIRED_COLUMNS) -> Iterator[tuple[Path, pa.Table]]:
+    """Each shard of a run with its `columns` (as `read_records` reads them), one at a time, so that a
+    reader's memory is one shard's, not the run's. An unreadable shard is a RunError naming it."""
+    for path in RunFolder(out).shard_paths():
+        yield path, _read_shard(path, columns, required)
+
+
 def bad_shards(out: str | Path) -> list[BadShard]:
-    """The shards of a run that cannot be read whole (every column is read, so this costs a full read)."""
+    """The shards of a run that cannot be read whole (every column is read, so this costs a full read,
+    one shard at a time)."""
     found: list[BadShard] = []
-    read_records(out, must_exist=False, skip_bad=True, on_skip=found.append)
+    for path in RunFolder(out).shard_paths():
+        try:
+            _read_shard(path, None, REQUIRED_COLUMNS)
+        except RunError as exc:
+            found.append(BadShard(path, str(exc).removeprefix(f"record shard {path}").lstrip(": ")))
     return found
 
 
@@ -252,6 +284,13 @@ def backends_on_disk(out: str | Path) -> list[tuple[dict[str, str], Path]]:
         for value in flat.group_by(flat.column_names).aggregate([]).to_pylist():
             seen.setdefault(json.dumps(value, sort_keys=True), (value, path))
     return list(seen.values())
+
+
+def written_key_set(out: str | Path) -> KeySet:
+    """(item_id, task) of every record on disk as 16-byte digests (storage/keys.py), read a shard and
+    two columns at a time: what `--resume` holds in memory, whatever the run's size."""
+    return KeySet(key_digests(t.column("item_id").to_pylist(), t.column("task").to_pylist())
+                  for _, t in iter_shards(out, list(KEY_COLUMNS)))
 
 
 def written_keys(out: str | Path) -> set[tuple[str, str]]:

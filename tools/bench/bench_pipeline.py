@@ -1,11 +1,17 @@
-"""Throughput and memory of `oval label` with the offline backends, at two corpus sizes.
+"""Throughput and memory of `oval label` with the offline backends, at several corpus sizes, against the
+bare per-item work.
 
 Each size runs `oval label` in a fresh subprocess (its own local Ray) while this script samples the
 resident memory of the whole process tree (driver + Ray workers) and of the driver alone. The
 manifest reuses a small set of synthesized frames under distinct item ids, so the per-item work is real
 and the corpus size is what varies.
 
-    .venv/bin/python tools/bench/bench_pipeline.py --sizes 200 2000 --workers 2
+After each size, the same items' bare work runs with no Ray and no pipeline, in `--workers` plain
+processes on the same cores: decode the rgb and label, check the depth header (decode the depth too
+when grasps are on), the gt box and masks, their RLE, and the grasp planner when it is on. `oval label`'s
+items/s is reported as a share of that (the physical limit of this machine for this work).
+
+    .venv/bin/python tools/bench/bench_pipeline.py --sizes 2000 20000 --workers 2
 """
 
 from __future__ import annotations
@@ -98,12 +104,60 @@ def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
     }
 
 
+def _bare_items(rows: list[dict], grasp: str) -> int:
+    """The per-item work of the gt pipeline, in plain Python (one process's share of the items)."""
+    import numpy as np
+
+    from schemas.rle import encode_mask
+    from schemas.vocab import UMD_AFFORDANCE_IDS
+    from stages.segment.base import clip_to_box
+    from storage.datafiles import check_depth, clear_cache, load_depth, load_label, load_rgb
+
+    planner = None
+    if grasp != "none":
+        from stages.grasp.base import GRASP_PLANNERS, GraspRequest
+
+        planner = GRASP_PLANNERS.create(grasp)
+        planner.setup()
+    for row in rows:
+        clear_cache()  # as in the pipeline, whose decode cache misses on a cycle of 48 frames x 3 files
+        rgb = load_rgb(row["rgb_path"])
+        shape = rgb.shape[:2]
+        label = load_label(row["label_path"], shape)
+        depth = load_depth(row["depth_path"], shape) if planner else check_depth(row["depth_path"], shape)
+        ys, xs = np.nonzero(label > 0)
+        box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        for task in row["tasks"]:
+            mask = clip_to_box(label == UMD_AFFORDANCE_IDS[task], box)
+            encode_mask(mask)
+            if planner is not None:
+                planner.plan(GraspRequest(depth, mask, tuple(row["intrinsics"]), row))
+    return len(rows)
+
+
+def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str) -> float:
+    """Items/s of the bare per-item work over the manifest's first `n` items in `workers` processes."""
+    import multiprocessing as mp
+
+    from manifests.io import read_manifest
+
+    rows = read_manifest(manifest).slice(0, n).to_pylist()
+    chunks = [rows[i::workers] for i in range(workers)]
+    with mp.get_context("fork").Pool(workers) as pool:
+        pool.map(abs, range(workers))  # the processes are up before the clock starts
+        start = time.perf_counter()
+        done = sum(pool.starmap(_bare_items, [(c, grasp) for c in chunks]))
+        wall = time.perf_counter() - start
+    return done / wall
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[200, 2000])
     ap.add_argument("--frames", type=int, default=48, help="distinct synthesized frames behind the items")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--grasp", default="none", help="grasp backend (none = detect, ground, segment only)")
+    ap.add_argument("--bare-items", type=int, default=4000, help="items the bare measure runs per size (at most)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
         tmp = Path(tmp)
@@ -112,6 +166,9 @@ def main() -> None:
         for n in args.sizes:
             manifest = replicated_manifest(tmp / "umd", n, tmp / f"m{n}.parquet")
             results[n] = run_once(manifest, tmp / f"out{n}", args.workers, args.grasp)
+            bare = bare_items_per_s(manifest, min(n, args.bare_items), args.workers, args.grasp)
+            results[n]["bare_items_per_s"] = round(bare, 1)
+            results[n]["share_of_bare"] = round(results[n]["items_per_s"] / bare, 3)
             print(json.dumps({"size": n, **results[n]}), flush=True)
     small, large = results[min(results)], results[max(results)]
 
@@ -119,6 +176,8 @@ def main() -> None:
         return " / ".join(f"{n}: {format(r[key], fmt)}" for n, r in results.items())
 
     print(f"\nitems/s: {row('items_per_s', '.1f')}")
+    print(f"bare per-item work, items/s (no Ray, {args.workers} processes): {row('bare_items_per_s', '.1f')}")
+    print(f"oval label as a share of bare: {row('share_of_bare', '.2f')}")
     print(f"Ray start-up (s): {row('ray_startup_s', '.1f')}")
     for key, what in (("peak_tree_mib", "process tree"), ("peak_driver_mib", "driver")):
         print(f"peak memory, {what} (MiB): {row(key, '.0f')}  (largest / smallest = {large[key] / small[key]:.2f})")

@@ -15,6 +15,8 @@ import pyarrow.parquet as pq
 from manifests.errors import ManifestError
 from schemas.manifest import MANIFEST_SCHEMA, REQUIRED_COLUMNS
 from storage.atomic import atomic_write
+from storage.fs import is_file, is_uri, open_input, parent, resolve
+from storage.fs import suffix as file_suffix
 from storage.keys import digests, repeated
 
 _LIST_COLUMNS = ("objects", "tasks", "intrinsics")
@@ -180,15 +182,24 @@ def validate(table: pa.Table, path: Path | str, first_row: int = 1) -> pa.Table:
     return table
 
 
+def _location(path: str | Path) -> Path | str:
+    """A local manifest as a Path, one in object storage as its URI (storage/fs.py)."""
+    return path if is_uri(path) else Path(path)
+
+
 def read_manifest(path: str | Path) -> pa.Table:
-    """A manifest from Parquet, CSV or JSONL; relative paths in it are resolved against its folder."""
-    p = Path(path)
-    if not p.is_file():
+    """A manifest from Parquet, CSV or JSONL; relative paths in it are resolved against its folder. On
+    object storage (a URI), Parquet only."""
+    p = _location(path)
+    if not is_file(p):
         raise ManifestError(f"manifest not found: {p}")
-    suffix = p.suffix.lower()
+    suffix = file_suffix(p)
+    if is_uri(p) and suffix != ".parquet":
+        raise ManifestError(f"{p}: a manifest in object storage must be Parquet")
     if suffix == ".parquet":
         try:
-            table = pq.read_table(p)
+            with open_input(p) as fh:
+                table = pq.read_table(fh)
         except (pa.ArrowInvalid, OSError) as exc:
             raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
     elif suffix in (".csv", ".jsonl", ".ndjson"):
@@ -198,7 +209,7 @@ def read_manifest(path: str | Path) -> pa.Table:
     table = validate(table, p)
     if len(table) == 0:
         raise ManifestError(f"{p}: the manifest is empty")
-    return _resolve_paths(table, p.parent)
+    return _resolve_paths(table, parent(p))
 
 
 def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table]:
@@ -207,16 +218,16 @@ def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table
     and JSONL are parsed whole, then cut). A duplicate item id across batches is found from 16-byte
     digests of the ids seen (storage/keys.py) and raised after the last batch: consume the whole scan
     before acting on it."""
-    p = Path(path)
-    if p.suffix.lower() != ".parquet":
+    p = _location(path)
+    if file_suffix(p) != ".parquet":
         table = read_manifest(p)
         for start in range(0, len(table), batch_rows):
             yield table.slice(start, batch_rows)
         return
-    if not p.is_file():
+    if not is_file(p):
         raise ManifestError(f"manifest not found: {p}")
     try:
-        reader = pq.ParquetFile(p)
+        reader = pq.ParquetFile(open_input(p))
         batches = reader.iter_batches(batch_size=batch_rows)
     except (pa.ArrowInvalid, OSError) as exc:
         raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
@@ -234,18 +245,18 @@ def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table
         table = validate(pa.Table.from_batches([batch]), p, first_row=row)
         seen.append(digests(table.column("item_id").to_pylist()))
         row += table.num_rows
-        yield _resolve_paths(table, p.parent)
+        yield _resolve_paths(table, parent(p))
     if row == 1:
         raise ManifestError(f"{p}: the manifest is empty")
     if len(seen) > 1 and len(repeated(np.concatenate(seen))):
         _raise_duplicate(p, batch_rows)
 
 
-def _raise_duplicate(path: Path, batch_rows: int) -> None:
+def _raise_duplicate(path: Path | str, batch_rows: int) -> None:
     """Name an item id that two rows of a scanned manifest share (the rare path: a second scan)."""
     rows: dict[str, list[int]] = {}
     n = 0
-    for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_rows, columns=["item_id"]):
+    for batch in pq.ParquetFile(open_input(path)).iter_batches(batch_size=batch_rows, columns=["item_id"]):
         for item_id in batch.column(0).to_pylist():
             n += 1
             rows.setdefault(item_id, []).append(n)
@@ -255,10 +266,10 @@ def _raise_duplicate(path: Path, batch_rows: int) -> None:
         raise ManifestError(f"{path}: {len(dupes)} duplicate item_id(s), e.g. {first!r} at rows {at[:5]}")
 
 
-def _resolve_paths(table: pa.Table, base: Path) -> pa.Table:
+def _resolve_paths(table: pa.Table, base: Path | str) -> pa.Table:
     for col in ("rgb_path", "depth_path", "label_path"):
         values = table.column(col).to_pylist()
-        resolved = [None if v is None else str((base / v) if not Path(v).is_absolute() else Path(v)) for v in values]
+        resolved = [None if v is None else resolve(base, v) for v in values]
         field = MANIFEST_SCHEMA.field(col)
         table = table.set_column(table.schema.get_field_index(col), field, pa.array(resolved, field.type))
     return table

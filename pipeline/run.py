@@ -26,6 +26,7 @@ from pipeline.todo import Todo, clear_todo, count_manifest, write_todo
 from stages.base import Resources
 from stages.ground.base import Grounder
 from storage.errors import RunError, SpecError
+from storage.fs import is_uri
 from storage.keys import KeySet
 from storage.run_folder import (
     LOCK_FILE,
@@ -133,7 +134,7 @@ def label(
             show_progress=config.run.progress if progress is None else progress,
             report=RunReport(
                 out=out,
-                manifest=Path(manifest_path).resolve(),
+                manifest=manifest_path if is_uri(manifest_path) else Path(manifest_path).resolve(),
                 resumed=resume,
                 backends=backend_specs(config),
                 config=redacted(config),

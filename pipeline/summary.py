@@ -131,7 +131,7 @@ class RunReport:
     """What run.json says about this run beyond the records on disk; the run fills it in as it goes."""
 
     out: Path
-    manifest: Path
+    manifest: Path | str  # a local path, or a URI (storage/fs.py)
     resumed: bool
     backends: dict[str, str]
     config: dict[str, Any]  # the resolved config, secrets redacted

@@ -14,10 +14,14 @@ anything else (an 8-bit PNG would be read as millimetres and give nonsense heigh
 Several stages read the same files of an item (the detector, the segmenter and the grasp planner);
 a small per-process cache of decoded files, keyed by path, size and mtime, keeps that to one decode.
 The cache is bounded in entries and in bytes. Callers get a copy, so they may change it.
+
+Every file is opened through `storage.fs` (a local path or a URI such as `s3://bucket/key`), and decoded
+from memory: one way in for every input, wherever it lives.
 """
 
 from __future__ import annotations
 
+import io
 import os
 import struct
 import warnings
@@ -30,6 +34,7 @@ import numpy as np
 
 from schemas.vocab import UMD_AFFORDANCES
 from storage.errors import InputError
+from storage.fs import file_info, is_file, is_uri, open_input, read_bytes, suffix
 
 _UMD_IDS = np.array([0, *UMD_AFFORDANCES], dtype=np.int64)
 
@@ -58,10 +63,18 @@ def max_image_pixels() -> int:
     return _max_image_pixels
 
 
-def _cached(kind: str, p: Path, decode: Callable[[Path], np.ndarray]) -> np.ndarray:
-    global _cache_bytes
+def _stamp(p: Path | str) -> tuple[int | None, int | None]:
+    """(size, mtime in ns) of a file, which with its path keys the decode cache."""
+    if is_uri(p):
+        info = file_info(p)
+        return info.size, info.mtime_ns
     st = os.stat(p)
-    key = (kind, str(p), st.st_size, st.st_mtime_ns)
+    return st.st_size, st.st_mtime_ns
+
+
+def _cached(kind: str, p: Path | str, decode: Callable[[Path | str], np.ndarray]) -> np.ndarray:
+    global _cache_bytes
+    key = (kind, str(p), *_stamp(p))
     hit = _cache.get(key)
     if hit is None:
         hit = decode(p)
@@ -86,7 +99,7 @@ def clear_cache() -> None:
     _cache_bytes = 0
 
 
-def image_header(p: Path, what: str, limit: int | None = None) -> tuple[int, int, str]:
+def image_header(p: Path | str, what: str, limit: int | None = None) -> tuple[int, int, str]:
     """(width, height, PIL mode) from the file's header, without decoding it; an image over the pixel
     limit is an InputError naming the file and its size."""
     from PIL import Image, UnidentifiedImageError
@@ -95,7 +108,7 @@ def image_header(p: Path, what: str, limit: int | None = None) -> tuple[int, int
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with Image.open(p) as img:
+            with open_input(p) as fh, Image.open(fh) as img:
                 (w, h), mode = img.size, img.mode
     except Image.DecompressionBombError as exc:  # Pillow's own bound (over ~179 MP) is also ours
         raise InputError(f"{what} file {p} is too large to decode (limit {limit} pixels): {exc}") from None
@@ -109,13 +122,18 @@ def image_header(p: Path, what: str, limit: int | None = None) -> tuple[int, int
     return w, h, mode
 
 
-def _exists(path: str | None, what: str) -> Path:
+def _exists(path: str | None, what: str) -> Path | str:
     if not path:
         raise InputError(f"no {what} path")
-    p = Path(path)
-    if not p.is_file():
+    p: Path | str = path if is_uri(path) else Path(path)
+    if not is_file(p):
         raise InputError(f"{what} file not found: {path}")
     return p
+
+
+def _decode_bytes(p: Path | str, flags: int) -> np.ndarray | None:
+    data = np.frombuffer(read_bytes(p), dtype=np.uint8)
+    return cv2.imdecode(data, flags) if data.size else None
 
 
 def load_rgb(path: str | None) -> np.ndarray:
@@ -123,9 +141,9 @@ def load_rgb(path: str | None) -> np.ndarray:
     return _cached("rgb", _exists(path, "rgb"), _decode_rgb)
 
 
-def _decode_rgb(p: Path) -> np.ndarray:
+def _decode_rgb(p: Path | str) -> np.ndarray:
     image_header(p, "rgb")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    img = _decode_bytes(p, cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
         raise InputError(f"rgb file is not a readable image: {p}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -150,17 +168,17 @@ def _depth_format_error(p: Path | str, mode: str) -> InputError:
 
 
 def _check_depth_mode(p: Path | str, mode: str) -> None:
-    suffix = Path(p).suffix.lower()
-    if mode in _DEPTH_MM_MODES and suffix == ".png":
+    ext = suffix(p)
+    if mode in _DEPTH_MM_MODES and ext == ".png":
         return
-    if mode in _DEPTH_M_MODES and suffix in (".tif", ".tiff"):
+    if mode in _DEPTH_M_MODES and ext in (".tif", ".tiff"):
         return
     raise _depth_format_error(p, mode)
 
 
-def _decode_depth(p: Path) -> np.ndarray:
+def _decode_depth(p: Path | str) -> np.ndarray:
     _check_depth_mode(p, image_header(p, "depth")[2])
-    raw = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH)
+    raw = _decode_bytes(p, cv2.IMREAD_ANYDEPTH)
     if raw is None or raw.ndim != 2:
         raise InputError(f"depth file is not a single-channel image: {p}")
     if raw.dtype not in (np.uint16, np.float32):
@@ -177,17 +195,19 @@ def load_label(path: str | None, shape: tuple[int, int] | None = None) -> np.nda
     return label
 
 
-def _decode_label(p: Path) -> np.ndarray:
-    if p.suffix == ".mat":
+def _decode_label(p: Path | str) -> np.ndarray:
+    if suffix(p) == ".mat":
         from scipy.io import loadmat, whosmat
 
         try:
-            sizes = {name: shape for name, shape, _ in whosmat(str(p))}  # headers only
+            data = io.BytesIO(read_bytes(p))
+            sizes = {name: shape for name, shape, _ in whosmat(data)}  # headers only
+            data.seek(0)
             pixels = int(np.prod(sizes.get("gt_label", (0,)), dtype=np.int64))
             if pixels > _max_image_pixels:
                 raise InputError(f"label file {p}: gt_label is {sizes['gt_label']}, over the limit of "
                                  f"{_max_image_pixels} pixels ([run] max_image_pixels)")
-            data = loadmat(str(p))
+            data = loadmat(data)
         except InputError:
             raise
         except Exception as exc:  # noqa: BLE001 - scipy raises many types for a broken file
@@ -204,7 +224,7 @@ def _decode_label(p: Path) -> np.ndarray:
         label = label.astype(np.uint8)
     else:
         image_header(p, "label")
-        label = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        label = _decode_bytes(p, cv2.IMREAD_GRAYSCALE)
         if label is None:
             raise InputError(f"label file is not a readable image: {p}")
     return label

@@ -116,6 +116,9 @@ def label(
     progress: bool | None = None,
 ) -> dict[str, Any]:
     """Label every (item, task) of the manifest that has no record in OUT yet. Returns the summary."""
+    if is_uri(out):
+        raise RunError(f"output {out}: a run folder in object storage is not supported yet; OUT must be a local "
+                       "or shared (NFS) folder that every worker can write (the inputs may be URIs: docs/scale.md)")
     out = Path(out).resolve()
     config = with_absolute_paths(copy.deepcopy(config))
     check_out_dir(out, resume)

@@ -39,7 +39,7 @@ def _overrides(**flags: Any) -> dict[str, dict[str, Any]]:
 def label_command(
     manifest: Annotated[str, typer.Argument(help="Manifest (.parquet, .csv or .jsonl; a URI such as "
                                                "s3://bucket/m.parquet in object storage, Parquet only).")],
-    out: Annotated[Path, typer.Option("-o", "--out", help="Output folder (records/, run.json).")],
+    out: Annotated[str, typer.Option("-o", "--out", help="Output folder (records/, run.json).")],
     config: Annotated[Path | None, typer.Option("--config", "-c", help="run.toml")] = None,
     preset: Annotated[str | None, typer.Option(help="A shipped preset (see `oval presets`).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue a run in OUT: only missing records are made.")] = False,

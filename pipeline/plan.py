@@ -53,10 +53,11 @@ def build_dataset(
     # A stage's own exception (a SpecError from a backend that cannot load) reaches the driver as itself,
     # not as Ray Data's UserCodeException that has lost it.
     ray.data.DataContext.get_current().raise_original_map_exception = True
-    # One block per part file, read by a worker (no CPU reserved: it is I/O, and the stage actors hold
-    # the CPUs); the driver holds only the part paths.
+    # One block per part file, read by a worker; the driver holds only the part paths. The reader reserves
+    # no CPU (the stage actors hold them; reading a part takes milliseconds) and runs one task at a time:
+    # unbounded, a 0-CPU task would start a worker process per part at once.
     ds = ray.data.from_items([{"part": p} for p in todo.parts], override_num_blocks=len(todo.parts))
-    ds = ds.map_batches(read_part, batch_format="numpy", batch_size=None, num_cpus=0)
+    ds = ds.map_batches(read_part, batch_format="numpy", batch_size=None, num_cpus=0, concurrency=1)
     own_batch = frozenset(n for n in stage_names(config) if "batch_size" in section_of(config, n).options)
     groups = stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages, own_batch)
     for i, group in enumerate(groups):

@@ -101,6 +101,7 @@ def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
         "peak_tree_mib": round(mem.peak_tree / 2**20, 1),
         "peak_driver_mib": round(mem.peak_driver / 2**20, 1),
         "by_status": run["records"]["by_status"],
+        "stage_mean_ms": {k: v["mean_ms"] for k, v in run["records"]["stage_time"].items()},
     }
 
 

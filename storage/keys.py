@@ -14,7 +14,6 @@ from collections.abc import Iterable
 import numpy as np
 
 DIGEST = np.dtype([("hi", "<u8"), ("lo", "<u8")])
-_SEP = "\x1f"  # unit separator: cannot occur in a key part that came through the manifest's checks unnoticed
 
 
 def digests(keys: Iterable[str]) -> np.ndarray:
@@ -24,7 +23,8 @@ def digests(keys: Iterable[str]) -> np.ndarray:
 
 
 def key_digests(item_ids: Iterable[str], tasks: Iterable[str]) -> np.ndarray:
-    return digests(f"{i}{_SEP}{t}" for i, t in zip(item_ids, tasks, strict=True))
+    """The digest of each (item_id, task); the id's length leads, so no two pairs spell the same text."""
+    return digests(f"{len(i)}:{i}{t}" for i, t in zip(item_ids, tasks, strict=True))
 
 
 class KeySet:

@@ -112,7 +112,7 @@ def write_shard(out: str | Path, table: pa.Table, keyed: bool = False) -> Path:
 def keyed_shard_name(table: pa.Table) -> str:
     digest = hashlib.blake2b(digest_size=16)
     for item_id, task in zip(table.column("item_id").to_pylist(), table.column("task").to_pylist(), strict=True):
-        digest.update(f"{item_id}\x1f{task}\x1e".encode())
+        digest.update(f"{len(item_id)}:{item_id}{len(task)}:{task}".encode())
     return f"{SHARD_PREFIX}{digest.hexdigest()}.parquet"
 
 

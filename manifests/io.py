@@ -20,6 +20,8 @@ from storage.fs import suffix as file_suffix
 from storage.keys import digests, repeated
 
 _LIST_COLUMNS = ("objects", "tasks", "intrinsics")
+# A Parquet reader holds one row group at a time: small ones keep a scan's memory flat (scan_manifest).
+MANIFEST_ROW_GROUP = 16_384
 
 
 def _split_list(value: Any, path: Path, line: int, column: str) -> Any:
@@ -276,7 +278,7 @@ def _resolve_paths(table: pa.Table, base: Path | str) -> pa.Table:
 
 
 def write_manifest(table: pa.Table, path: str | Path) -> Path:
-    """Validate and write a manifest atomically (Parquet)."""
+    """Validate and write a manifest atomically (Parquet, in row groups of MANIFEST_ROW_GROUP rows)."""
     p = Path(path)
     table = validate(table, p)
-    return atomic_write(p, lambda fh: pq.write_table(table, fh))
+    return atomic_write(p, lambda fh: pq.write_table(table, fh, row_group_size=MANIFEST_ROW_GROUP))

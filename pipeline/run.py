@@ -30,6 +30,7 @@ from storage.fs import is_uri
 from storage.keys import KeySet
 from storage.run_folder import (
     LOCK_FILE,
+    TODO_DIR,
     RunFolder,
     backends_on_disk,
     load_run_json,
@@ -61,7 +62,8 @@ def usage_error_in(exc: BaseException) -> BaseException | None:
 def check_out_dir(out: Path, resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise RunError(f"output {out} exists and is not a directory")
-    if out.exists() and any(p.name != LOCK_FILE for p in out.iterdir()) and not resume:
+    # The lock and a killed run's part files are no records: such an OUT may start afresh.
+    if out.exists() and any(p.name not in (LOCK_FILE, TODO_DIR) for p in out.iterdir()) and not resume:
         raise RunError(f"output {out} is not empty: pass --resume to continue that run (it is never overwritten)")
 
 

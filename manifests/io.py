@@ -4,17 +4,24 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from manifests.errors import ManifestError
 from schemas.manifest import MANIFEST_SCHEMA, REQUIRED_COLUMNS
 from storage.atomic import atomic_write
+from storage.fs import is_file, is_uri, open_input, parent, resolve
+from storage.fs import suffix as file_suffix
+from storage.keys import digests, repeated
 
 _LIST_COLUMNS = ("objects", "tasks", "intrinsics")
+# A Parquet reader holds one row group at a time: small ones keep a scan's memory flat (scan_manifest).
+MANIFEST_ROW_GROUP = 16_384
 
 
 def _split_list(value: Any, path: Path, line: int, column: str) -> Any:
@@ -137,8 +144,10 @@ def _check_names(where: str, tasks: list[str | None], objects: list[str | None] 
         seen[key] = task  # type: ignore[assignment]
 
 
-def validate(table: pa.Table, path: Path | str) -> pa.Table:
-    """Cast to the manifest schema; check required columns, empty tasks and duplicate item ids."""
+def validate(table: pa.Table, path: Path | str, first_row: int = 1) -> pa.Table:
+    """Cast to the manifest schema; check required columns, empty tasks and duplicate item ids.
+
+    `first_row` is the file row of the table's first row (a batch of a scanned manifest)."""
     missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
     if missing:
         raise ManifestError(f"{path}: missing required column(s) {missing}")
@@ -155,7 +164,7 @@ def validate(table: pa.Table, path: Path | str) -> pa.Table:
     ids = table.column("item_id").to_pylist()
     columns = (ids, table.column("rgb_path").to_pylist(), table.column("tasks").to_pylist(),
                table.column("objects").to_pylist())
-    for row, (item_id, rgb, tasks, objects) in enumerate(zip(*columns, strict=True), start=1):
+    for row, (item_id, rgb, tasks, objects) in enumerate(zip(*columns, strict=True), start=first_row):
         if not item_id or not item_id.strip():
             raise ManifestError(f"{path}: row {row}: empty item_id")
         if not rgb or not rgb.strip():
@@ -168,22 +177,31 @@ def validate(table: pa.Table, path: Path | str) -> pa.Table:
     dupes = [i for i, c in Counter(ids).items() if c > 1]
     if dupes:
         first = dupes[0]
-        rows = [n for n, i in enumerate(ids, start=1) if i == first]
+        rows = [n for n, i in enumerate(ids, start=first_row) if i == first]
         raise ManifestError(
             f"{path}: {len(dupes)} duplicate item_id(s), e.g. {first!r} at rows {rows[:5]}"
         )
     return table
 
 
+def _location(path: str | Path) -> Path | str:
+    """A local manifest as a Path, one in object storage as its URI (storage/fs.py)."""
+    return path if is_uri(path) else Path(path)
+
+
 def read_manifest(path: str | Path) -> pa.Table:
-    """A manifest from Parquet, CSV or JSONL; relative paths in it are resolved against its folder."""
-    p = Path(path)
-    if not p.is_file():
+    """A manifest from Parquet, CSV or JSONL; relative paths in it are resolved against its folder. On
+    object storage (a URI), Parquet only."""
+    p = _location(path)
+    if not is_file(p):
         raise ManifestError(f"manifest not found: {p}")
-    suffix = p.suffix.lower()
+    suffix = file_suffix(p)
+    if is_uri(p) and suffix != ".parquet":
+        raise ManifestError(f"{p}: a manifest in object storage must be Parquet")
     if suffix == ".parquet":
         try:
-            table = pq.read_table(p)
+            with open_input(p) as fh:
+                table = pq.read_table(fh)
         except (pa.ArrowInvalid, OSError) as exc:
             raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
     elif suffix in (".csv", ".jsonl", ".ndjson"):
@@ -193,20 +211,74 @@ def read_manifest(path: str | Path) -> pa.Table:
     table = validate(table, p)
     if len(table) == 0:
         raise ManifestError(f"{p}: the manifest is empty")
-    return _resolve_paths(table, p.parent)
+    return _resolve_paths(table, parent(p))
 
 
-def _resolve_paths(table: pa.Table, base: Path) -> pa.Table:
+def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table]:
+    """The manifest of `read_manifest` in validated, path-resolved batches of up to `batch_rows` rows, so that
+    a reader's memory does not grow with the manifest: a Parquet manifest is read a batch at a time (CSV
+    and JSONL are parsed whole, then cut). A duplicate item id across batches is found from 16-byte
+    digests of the ids seen (storage/keys.py) and raised after the last batch: consume the whole scan
+    before acting on it."""
+    p = _location(path)
+    if file_suffix(p) != ".parquet":
+        table = read_manifest(p)
+        for start in range(0, len(table), batch_rows):
+            yield table.slice(start, batch_rows)
+        return
+    if not is_file(p):
+        raise ManifestError(f"manifest not found: {p}")
+    try:
+        reader = pq.ParquetFile(open_input(p))
+        batches = reader.iter_batches(batch_size=batch_rows)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+    seen: list[np.ndarray] = []
+    row = 1
+    while True:
+        try:
+            batch = next(batches, None)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+        if batch is None:
+            break
+        if batch.num_rows == 0:
+            continue
+        table = validate(pa.Table.from_batches([batch]), p, first_row=row)
+        seen.append(digests(table.column("item_id").to_pylist()))
+        row += table.num_rows
+        yield _resolve_paths(table, parent(p))
+    if row == 1:
+        raise ManifestError(f"{p}: the manifest is empty")
+    if len(seen) > 1 and len(repeated(np.concatenate(seen))):
+        _raise_duplicate(p, batch_rows)
+
+
+def _raise_duplicate(path: Path | str, batch_rows: int) -> None:
+    """Name an item id that two rows of a scanned manifest share (the rare path: a second scan)."""
+    rows: dict[str, list[int]] = {}
+    n = 0
+    for batch in pq.ParquetFile(open_input(path)).iter_batches(batch_size=batch_rows, columns=["item_id"]):
+        for item_id in batch.column(0).to_pylist():
+            n += 1
+            rows.setdefault(item_id, []).append(n)
+    dupes = {i: r for i, r in rows.items() if len(r) > 1}
+    if dupes:
+        first, at = next(iter(dupes.items()))
+        raise ManifestError(f"{path}: {len(dupes)} duplicate item_id(s), e.g. {first!r} at rows {at[:5]}")
+
+
+def _resolve_paths(table: pa.Table, base: Path | str) -> pa.Table:
     for col in ("rgb_path", "depth_path", "label_path"):
         values = table.column(col).to_pylist()
-        resolved = [None if v is None else str((base / v) if not Path(v).is_absolute() else Path(v)) for v in values]
+        resolved = [None if v is None else resolve(base, v) for v in values]
         field = MANIFEST_SCHEMA.field(col)
         table = table.set_column(table.schema.get_field_index(col), field, pa.array(resolved, field.type))
     return table
 
 
 def write_manifest(table: pa.Table, path: str | Path) -> Path:
-    """Validate and write a manifest atomically (Parquet)."""
+    """Validate and write a manifest atomically (Parquet, in row groups of MANIFEST_ROW_GROUP rows)."""
     p = Path(path)
     table = validate(table, p)
-    return atomic_write(p, lambda fh: pq.write_table(table, fh))
+    return atomic_write(p, lambda fh: pq.write_table(table, fh, row_group_size=MANIFEST_ROW_GROUP))

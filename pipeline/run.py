@@ -1,9 +1,10 @@
 """`oval label`: the whole run from a manifest to records, resumable after any kill.
 
 `label` checks what it can before Ray starts (OUT, the manifest, the backends, --resume's backends), takes
-OUT's lock, then runs the steps: clear temp shards and find what is left to do -> start or join Ray ->
-start the run's grounder actor -> stream the Ray Data plan's record batches into shards under a progress
-bar -> stop the grounder -> write run.json from the records on disk (pipeline/summary.py).
+OUT's lock, then runs the steps: clear temp shards and write what is left to do as part files
+(pipeline/todo.py) -> start or join Ray -> start the run's grounder actor -> run the Ray Data plan, whose
+last stage group writes the shards, under a progress bar -> stop the grounder -> write run.json from the
+records on disk (pipeline/summary.py). The driver never holds the manifest as rows nor any record.
 """
 
 from __future__ import annotations
@@ -18,20 +19,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import pyarrow as pa
-
-from manifests.io import read_manifest
+from manifests.io import scan_manifest
 from pipeline.build import backend_specs, grounder_options, run_context, uses_grounder, validate_backends
 from pipeline.config import RunConfig, redacted, with_absolute_paths
 from pipeline.progress import record_bar
-from pipeline.records import finalize
 from pipeline.summary import RunReport, run_summary
+from pipeline.todo import SCAN_ROWS, Todo, clear_todo, count_manifest, write_todo
 from schemas.status import Status
 from stages.base import Resources
 from stages.ground.base import Grounder
 from storage.errors import RunError, SpecError
+from storage.fs import is_uri
+from storage.keys import KeySet
 from storage.run_folder import (
     LOCK_FILE,
+    TODO_DIR,
     RunFolder,
     backends_on_disk,
     drop_records,
@@ -39,8 +41,7 @@ from storage.run_folder import (
     quarantine_bad_shards,
     records_to_retry,
     write_run_json,
-    write_shard,
-    written_keys,
+    written_key_set,
 )
 
 
@@ -63,23 +64,6 @@ def usage_error_in(exc: BaseException) -> BaseException | None:
     return None
 
 
-def remaining_items(items: pa.Table, done: set[tuple[str, str]]) -> pa.Table:
-    """The manifest rows that still have tasks without a record, with only those tasks."""
-    if not done:
-        return items
-    keep, tasks = [], []
-    for i, (item_id, item_tasks) in enumerate(
-        zip(items.column("item_id").to_pylist(), items.column("tasks").to_pylist(), strict=True)
-    ):
-        todo = [t for t in item_tasks if (item_id, t) not in done]
-        if todo:
-            keep.append(i)
-            tasks.append(todo)
-    table = items.take(pa.array(keep, pa.int64()))
-    idx = table.schema.get_field_index("tasks")
-    return table.set_column(idx, "tasks", pa.array(tasks, type=table.schema.field("tasks").type))
-
-
 def check_retry(retry: frozenset[str] | set[str], resume: bool) -> frozenset[str]:
     """--retry's statuses: known ones (never pending or ok), and only with --resume."""
     retry = frozenset(str(s).strip() for s in retry)
@@ -94,16 +78,28 @@ def check_retry(retry: frozenset[str] | set[str], resume: bool) -> frozenset[str
     return retry
 
 
-def manifest_keys(items: pa.Table) -> set[tuple[str, str]]:
-    """(item_id, task) of every manifest row's tasks: the records this run would make."""
-    return {(i, t) for i, tasks in zip(items.column("item_id").to_pylist(), items.column("tasks").to_pylist(),
-                                       strict=True) for t in tasks}
+def retry_keys(out: Path, manifest: str | Path, rows: int, statuses: frozenset[str]) -> set[tuple[str, str]]:
+    """The records of these statuses that this run makes again (among the manifest's first `rows` rows): the
+    candidates come from the records on disk, the manifest is scanned in batches, never held whole."""
+    candidates = records_to_retry(out, statuses)
+    found: set[tuple[str, str]] = set()
+    seen = 0
+    for batch in scan_manifest(manifest, SCAN_ROWS) if candidates else ():
+        batch = batch.slice(0, max(0, rows - seen))
+        seen += len(batch)
+        for item_id, tasks in zip(batch.column("item_id").to_pylist(), batch.column("tasks").to_pylist(),
+                                  strict=True):
+            found.update((item_id, t) for t in tasks if (item_id, t) in candidates)
+        if seen >= rows:
+            break
+    return found
 
 
 def check_out_dir(out: Path, resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise RunError(f"output {out} exists and is not a directory")
-    if out.exists() and any(p.name != LOCK_FILE for p in out.iterdir()) and not resume:
+    # The lock and a killed run's part files are no records: such an OUT may start afresh.
+    if out.exists() and any(p.name not in (LOCK_FILE, TODO_DIR) for p in out.iterdir()) and not resume:
         raise RunError(f"output {out} is not empty: pass --resume to continue that run (it is never overwritten)")
 
 
@@ -145,7 +141,7 @@ class LabelRun:
     out: Path
     config: RunConfig
     resources: dict[str, Resources]  # per stage, from the built backends
-    todo: pa.Table  # the manifest rows (with only their tasks) that have no record yet
+    todo: Todo  # the part files of manifest rows (with only their tasks) that have no record yet
     show_progress: bool
     report: RunReport
 
@@ -162,13 +158,14 @@ def label(
 
     `retry` (with `resume`): statuses whose records are labelled again (e.g. {"llm_error"} after an outage);
     their old records are removed from the shards first (storage/run_folder.py:drop_records)."""
+    if is_uri(out):
+        raise RunError(f"output {out}: a run folder in object storage is not supported yet; OUT must be a local "
+                       "or shared (NFS) folder that every worker can write (the inputs may be URIs: docs/scale.md)")
     out = Path(out).resolve()
     config = with_absolute_paths(copy.deepcopy(config))
     retry = check_retry(retry, resume)
     check_out_dir(out, resume)
-    items = read_manifest(manifest_path)
-    if config.run.limit:
-        items = items.slice(0, config.run.limit)
+    rows = count_manifest(manifest_path, config.run.limit)
     resources = validate_backends(config, out)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
@@ -176,31 +173,36 @@ def label(
             quarantine_bad_shards(out)  # under the lock: no other run is writing these shards
             check_same_backends(out, config)
             if retry:
-                drop_records(out, records_to_retry(out, retry, manifest_keys(items)))
+                drop_records(out, retry_keys(out, manifest_path, rows, retry))
         run = LabelRun(
             out=out,
             config=config,
             resources=resources,
-            todo=items_to_label(out, items, resume),
+            todo=items_to_label(out, manifest_path, rows, config, resume),
             show_progress=config.run.progress if progress is None else progress,
             report=RunReport(
                 out=out,
-                manifest=Path(manifest_path).resolve(),
+                manifest=manifest_path if is_uri(manifest_path) else Path(manifest_path).resolve(),
                 resumed=resume,
                 backends=backend_specs(config),
                 config=redacted(config),
             ),
         )
         run.report.clock.ready(start_ray(config))
-        with backend_errors_as_usage_errors(), run_grounder(run) as grounder:
-            write_records(run, grounder)
+        try:
+            with backend_errors_as_usage_errors(), run_grounder(run) as grounder:
+                write_records(run, grounder)
+        finally:
+            clear_todo(out)
         return finish(run)
 
 
-def items_to_label(out: Path, items: pa.Table, resume: bool) -> pa.Table:
-    """Clear a killed run's temp shards; the manifest rows (and tasks) without a record yet."""
+def items_to_label(out: Path, manifest: str | Path, rows: int, config: RunConfig, resume: bool) -> Todo:
+    """Clear a killed run's temp shards and parts; write the first `rows` manifest rows (and of each only
+    the tasks) without a record yet as the run's part files."""
     RunFolder(out).remove_temp_files()
-    return remaining_items(items, written_keys(out) if resume else set())
+    done = written_key_set(out) if resume else KeySet()
+    return write_todo(out, manifest, rows, done, config.run.batch_size, config.run.workers)
 
 
 def start_ray(config: RunConfig) -> float:
@@ -227,7 +229,7 @@ def backend_errors_as_usage_errors() -> Iterator[None]:
 def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
     """One grounder per run, in front of the prompt store: every worker asks it through a proxy. Yields that
     proxy (None when no stage grounds or nothing is left to do); its usage counters go into the report."""
-    if not (uses_grounder(run.config) and len(run.todo)):
+    if not (uses_grounder(run.config) and run.todo.items):
         yield None
         return
     from pipeline.grounder_actor import RemoteGrounder, grounder_info, start_grounder_actor, stop_grounder_actor
@@ -244,19 +246,18 @@ def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
 
 
 def write_records(run: LabelRun, grounder: Grounder | None) -> None:
-    """Stream the plan's record batches into shards under a progress bar, counting into the report."""
-    from pipeline.plan import build_dataset, record_batches
+    """Run the plan under a progress bar; its last stage group writes the shards and says how many records
+    each holds, which is all the driver counts."""
+    from pipeline.plan import build_dataset, written_shards
 
-    run.report.items_processed = len(run.todo)
-    total = sum(len(t) for t in run.todo.column("tasks").to_pylist())
-    with record_bar(total, run.show_progress) as advance:
-        if not len(run.todo):
+    run.report.items_processed = run.todo.items
+    with record_bar(run.todo.tasks, run.show_progress) as advance:
+        if not run.todo.items:
             return
-        for batch in record_batches(build_dataset(run.todo, run.config, run.out, run.resources, grounder)):
-            if len(batch):
-                write_shard(run.out, finalize(batch))
-                run.report.records_written += len(batch)
-                advance(len(batch))
+        for batch in written_shards(build_dataset(run.todo, run.config, run.out, run.resources, grounder)):
+            n = sum(batch.column("records").to_pylist())
+            run.report.records_written += n
+            advance(n)
 
 
 def finish(run: LabelRun) -> dict[str, Any]:

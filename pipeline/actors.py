@@ -10,7 +10,7 @@ from pipeline.records import finalize
 from schemas.record import records_table
 from stages.base import Stage
 from storage.errors import SpecError
-from storage.run_folder import write_shard
+from storage.run_folder import write_staged_shard
 
 
 class StageActor:
@@ -25,7 +25,7 @@ class StageActor:
         # from the first batch, so that it reaches the driver as the SpecError it is. Raised here, in the
         # actor's creation, Ray would report only the actor's death, with the cause as text.
         self.load_error: SpecError | None = None
-        self.write_to = write_to  # the run folder, when this is the last group: it writes its shards
+        self.write_to = write_to  # the run's staging folder, when this is the last group: it writes its shards
         self.stages: list[Stage] = []
         try:
             self.stages = [build() for build in builds]
@@ -49,12 +49,13 @@ class StageActor:
 WRITTEN_SCHEMA = pa.schema([("shard", pa.string()), ("records", pa.int64())])
 
 
-def write_records(out: str, table: pa.Table) -> pa.Table:
-    """Finish a batch's records and write them as one shard, named by their keys (a retried batch
-    replaces its shard); what goes back to the driver is the shard's name and its record count."""
+def write_records(staging: str, table: pa.Table) -> pa.Table:
+    """Finish a batch's records and write them as one shard into the run's staging folder, named by their
+    keys (a retried batch replaces its shard); what goes back to the driver, which commits it into
+    records/, is the shard's name and its record count."""
     if not len(table):
         return WRITTEN_SCHEMA.empty_table()
-    path = write_shard(out, finalize(table), keyed=True)
+    path = write_staged_shard(staging, finalize(table))
     return pa.table({"shard": [path.name], "records": [len(table)]}, schema=WRITTEN_SCHEMA)
 
 

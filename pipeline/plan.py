@@ -46,10 +46,13 @@ def build_dataset(
     todo: Todo,
     config: RunConfig,
     out: Path,
+    staging: Path,
     resources: dict[str, Resources],
     grounder: Grounder | None = None,
 ) -> ray.data.Dataset:
-    """`grounder` (a client of the run's grounder actor) is shared by every stage that grounds."""
+    """`grounder` (a client of the run's grounder actor) is shared by every stage that grounds; the last
+    stage group writes its shards into `staging` (storage/run_folder.py:open_staging), the driver commits
+    them."""
     # A stage's own exception (a SpecError from a backend that cannot load) reaches the driver as itself,
     # not as Ray Data's UserCodeException that has lost it.
     ray.data.DataContext.get_current().raise_original_map_exception = True
@@ -62,7 +65,7 @@ def build_dataset(
     groups = stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages, own_batch)
     for i, group in enumerate(groups):
         res = group_resources(group, resources)
-        writes = str(out) if i == len(groups) - 1 else None  # the last group writes the shards
+        writes = str(staging) if i == len(groups) - 1 else None  # the last group writes the shards
         ds = ds.map_batches(
             named_actor_class(group),
             fn_constructor_args=([partial(build_stage, name, config, out, grounder) for name in group], writes),

@@ -33,11 +33,15 @@ from storage.fs import is_uri
 from storage.keys import KeySet
 from storage.run_folder import (
     LOCK_FILE,
+    STAGING_DIR,
     TODO_DIR,
     RunFolder,
     backends_on_disk,
+    close_staging,
+    commit_shard,
     drop_records,
     load_run_json,
+    open_staging,
     quarantine_bad_shards,
     records_to_retry,
     write_run_json,
@@ -99,7 +103,7 @@ def check_out_dir(out: Path, resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise RunError(f"output {out} exists and is not a directory")
     # The lock and a killed run's part files are no records: such an OUT may start afresh.
-    if out.exists() and any(p.name not in (LOCK_FILE, TODO_DIR) for p in out.iterdir()) and not resume:
+    if out.exists() and any(p.name not in (LOCK_FILE, TODO_DIR, STAGING_DIR) for p in out.iterdir()) and not resume:
         raise RunError(f"output {out} is not empty: pass --resume to continue that run (it is never overwritten)")
 
 
@@ -142,6 +146,7 @@ class LabelRun:
     config: RunConfig
     resources: dict[str, Resources]  # per stage, from the built backends
     todo: Todo  # the part files of manifest rows (with only their tasks) that have no record yet
+    staging: Path  # where the workers write this run's shards before the driver commits them
     show_progress: bool
     report: RunReport
 
@@ -179,6 +184,7 @@ def label(
             config=config,
             resources=resources,
             todo=items_to_label(out, manifest_path, rows, config, resume),
+            staging=open_staging(out),
             show_progress=config.run.progress if progress is None else progress,
             report=RunReport(
                 out=out,
@@ -194,6 +200,7 @@ def label(
                 write_records(run, grounder)
         finally:
             clear_todo(out)
+            close_staging(run.staging)
         return finish(run)
 
 
@@ -246,15 +253,19 @@ def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
 
 
 def write_records(run: LabelRun, grounder: Grounder | None) -> None:
-    """Run the plan under a progress bar; its last stage group writes the shards and says how many records
-    each holds, which is all the driver counts."""
+    """Run the plan under a progress bar; its last stage group writes the shards into the run's staging
+    folder and says how many records each holds; the driver, holding the lock, commits each into records/
+    and counts."""
     from pipeline.plan import build_dataset, written_shards
 
     run.report.items_processed = run.todo.items
     with record_bar(run.todo.tasks, run.show_progress) as advance:
         if not run.todo.items:
             return
-        for batch in written_shards(build_dataset(run.todo, run.config, run.out, run.resources, grounder)):
+        plan = build_dataset(run.todo, run.config, run.out, run.staging, run.resources, grounder)
+        for batch in written_shards(plan):
+            for name in batch.column("shard").to_pylist():
+                commit_shard(run.out, run.staging, name)
             n = sum(batch.column("records").to_pylist())
             run.report.records_written += n
             advance(n)

@@ -35,10 +35,12 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
-    """Call `write(fh)` on a temp file beside `path`, fsync it, then rename it to `path`."""
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], None], parents: bool = True) -> Path:
+    """Call `write(fh)` on a temp file beside `path`, fsync it, then rename it to `path` (`parents`: create
+    the folder when missing)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if parents:
+        path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_name(path)
     try:
         with open(tmp, "wb") as fh:

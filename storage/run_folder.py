@@ -9,6 +9,9 @@
       quarantine/                      shards `--resume` found unreadable, moved aside (their items relabelled)
       .todo/part-<n>.parquet           the manifest rows this run labels, cut into blocks the workers read
                                        (written by the driver before the plan starts, removed by the next run)
+      .staging/<run id>/shard-....parquet
+                                       shards written whole by the workers, not yet records: the driver,
+                                       holding the lock, renames each into records/ (`commit_shard`)
 
 Every reader of a run (pipeline resume, score, audit, export) goes through this module.
 
@@ -16,12 +19,20 @@ A shard is only ever written whole (a temp file renamed into place) and, by `--r
 rewritten whole: the records to label again are removed from their shards (each replaced atomically by
 its other rows) before the run makes them anew, so a key never has two records and no reader needs to
 resolve one (`drop_records`).
+
+Workers write shards, but only the driver that holds the lock puts them into records/. A Ray worker runs
+in a process group of its own: when the driver is killed, a worker may still finish its batch and write
+its shard seconds later, while the next `--resume` is already planning. Such a late shard lands in its
+dead run's staging folder, which the next run deletes unread (`open_staging`), so it can never add a
+record the next run also makes.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import shutil
 import sys
 import uuid
 from collections.abc import Callable, Iterator
@@ -33,7 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.record import RECORD_SCHEMA
-from storage.atomic import atomic_write, atomic_write_text, is_temp
+from storage.atomic import atomic_write, atomic_write_text, fsync_dir, is_temp
 from storage.errors import RunError
 from storage.keys import KeySet, key_digests
 
@@ -43,6 +54,7 @@ LOCK_FILE = ".lock"
 PROMPT_STORE_DIR = "prompt-store"
 QUARANTINE_DIR = "quarantine"
 TODO_DIR = ".todo"
+STAGING_DIR = ".staging"
 SHARD_PREFIX = "shard-"
 SHARD_GLOB = f"{SHARD_PREFIX}*.parquet"
 KEY_COLUMNS = ("item_id", "task")
@@ -82,6 +94,10 @@ class RunFolder:
     def todo(self) -> Path:
         return self.root / TODO_DIR
 
+    @property
+    def staging(self) -> Path:
+        return self.root / STAGING_DIR
+
     def new_shard_path(self) -> Path:
         return self.records / f"{SHARD_PREFIX}{uuid.uuid4().hex}.parquet"
 
@@ -112,6 +128,48 @@ def write_shard(out: str | Path, table: pa.Table, keyed: bool = False) -> Path:
     typed = table.cast(RECORD_SCHEMA)
     path = folder.records / keyed_shard_name(typed) if keyed else folder.new_shard_path()
     return atomic_write(path, lambda fh: pq.write_table(typed, fh))
+
+
+def open_staging(out: str | Path) -> Path:
+    """A new, empty staging folder for this run's shards. Called under the run lock: every staging folder
+    of an earlier (killed) run is deleted first, with whatever its late workers wrote there."""
+    folder = RunFolder(out)
+    if folder.staging.exists():
+        shutil.rmtree(folder.staging)
+    staging = folder.staging / uuid.uuid4().hex
+    staging.mkdir(parents=True)
+    return staging
+
+
+def close_staging(staging: str | Path) -> None:
+    """Remove this run's staging folder (what is left there was never committed)."""
+    staging = Path(staging)
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        staging.parent.rmdir()
+    except OSError:
+        pass  # not empty or gone: the next run's open_staging clears it
+
+
+def write_staged_shard(staging: str | Path, table: pa.Table) -> Path:
+    """A worker's shard, whole, in the run's staging folder, named by its keys (a batch written twice, by
+    a retried task, replaces its own file). The folder is never created here: a late worker of a killed
+    run, whose folder the next run has deleted, fails instead of writing."""
+    typed = table.cast(RECORD_SCHEMA)
+    return atomic_write(Path(staging) / keyed_shard_name(typed), lambda fh: pq.write_table(typed, fh),
+                        parents=False)
+
+
+def commit_shard(out: str | Path, staging: str | Path, name: str) -> Path:
+    """Put a staged shard into records/ (a rename; only the driver that holds the lock calls this)."""
+    if "/" in name or not (name.startswith(SHARD_PREFIX) and name.endswith(".parquet")):
+        raise RunError(f"{name!r} is not a shard name")
+    folder = RunFolder(out)
+    folder.records.mkdir(parents=True, exist_ok=True)
+    path = folder.records / name
+    os.replace(Path(staging) / name, path)
+    fsync_dir(folder.records)
+    return path
 
 
 def keyed_shard_name(table: pa.Table) -> str:

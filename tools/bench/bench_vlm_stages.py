@@ -22,7 +22,8 @@ Per backend, on the same synthesized UMD-layout images (`oval synth umd`, 640x48
   bare    the same backend object's processor and model, no Ray, no pipeline: the backend's own
           preprocessing calls (OWLv2's OpenCV resize, the processors, the tokenizer) and the model's forward at
           the backend's batch size, on images already decoded, on exactly the work the run did (one request per
-          image for a detector; for a segmenter the object-box requests the records name: every part tried),
+          image for a detector; for a segmenter one whole-object request per object box, as the segment stage's
+          whole-object check makes, and one per part tried),
           timed after a one-request warm-up. --repeat N interleaves N inside runs with N bare passes and
           keeps the best of each (the machine's load changes under both). sam's part boxes come from a tiny
           OWLv2 (32 px) inside the run; bare runs SAM alone, with the object box as the prompt.
@@ -55,7 +56,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from stages.detect.base import DETECTORS, DetectRequest  # noqa: E402
-from stages.segment.base import SEGMENTERS, PartRequest  # noqa: E402
+from stages.segment.base import OBJECT_PART, SEGMENTERS, PartRequest  # noqa: E402
 from storage.datafiles import load_rgb  # noqa: E402
 from storage.run_folder import read_records  # noqa: E402
 from tests.helpers import tiny_models  # noqa: E402
@@ -332,7 +333,9 @@ BARE = {"owlv2": bare_owlv2, "grounding-dino": bare_grounding_dino, "sam": bare_
 
 
 def workload(backend: str, records: list[dict], images: dict[str, np.ndarray]) -> list:
-    """The requests the run made: one per image for a detector, one per part tried for a segmenter."""
+    """The requests the run made: one per image for a detector; for a segmenter one whole-object request per
+    (image, object, box) (the whole-object check, stages/segment/stage.py:_object_masks) and one per part
+    tried."""
     if KIND[backend] == "detector":
         seen: dict[str, DetectRequest] = {}
         for r in records:
@@ -341,6 +344,13 @@ def workload(backend: str, records: list[dict], images: dict[str, np.ndarray]) -
                 seen[r["item_id"]] = DetectRequest(image, list(r["objects"]), {"rgb_path": r["rgb_path"]})
         return list(seen.values())
     out = []
+    objects = {}  # the segment stage's whole-object request: one per (image, object, box), before the parts
+    for r in records:
+        if r["object_box"] is not None:
+            key = (r["rgb_path"], r["object_label"], tuple(r["object_box"]))
+            objects.setdefault(key, PartRequest(images[key[0]], key[1] or "", OBJECT_PART, key[2], r["task"],
+                                                {"rgb_path": key[0]}))
+    out.extend(objects.values())
     for r in records:
         if r["object_box"] is None:
             continue

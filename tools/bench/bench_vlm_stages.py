@@ -19,7 +19,9 @@ Per backend, on the same synthesized UMD-layout images (`oval synth umd`, 640x48
           segmenter) or segmenter (gt detector), table:builtin grounding, max_reprompts 0, grasps off. The
           stage's own time is the sum of the records' stage_ms; wall is run.json's this_run.wall_s (it includes
           the actor start and the model load, so it is far below the stage figure for a handful of images).
-  bare    the same backend object's processor and model, no Ray, no pipeline: the backend's own
+  bare    in a fresh process of its own (as `oval label` is; same environment, same torch threads, both at
+          normal priority: the inside run gets RAY_worker_niceness=0, since Ray starts workers at nice 15),
+          the same backend object's processor and model, no Ray, no pipeline: the backend's own
           preprocessing calls (OWLv2's OpenCV resize, the processors, the tokenizer) and the model's forward at
           the backend's batch size, on images already decoded, on exactly the work the run did (one request per
           image for a detector; for a segmenter one whole-object request per object box, as the segment stage's
@@ -199,7 +201,7 @@ def run_inside(backend: str, spec: str, manifest: Path, work: Path, args, part_d
     cfg = work / f"{backend}.toml"
     cfg.write_text(run_config(backend, spec, args, part_detector))
     out = work / f"out-{backend}"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": str(args.threads)}
+    env = _same_env(args)
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "tools.cli", "label", str(manifest), "-o", str(out), "-c", str(cfg),
                            "--no-progress"], cwd=ROOT, env=env, capture_output=True, text=True)
@@ -213,7 +215,7 @@ def run_inside(backend: str, spec: str, manifest: Path, work: Path, args, part_d
     statuses: dict[str, int] = {}
     for r in recs:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1
-    return {"records": recs, "stage_s": stage_s, "wall_s": float(summary["this_run"]["wall_s"]),
+    return {"out": out, "records": recs, "stage_s": stage_s, "wall_s": float(summary["this_run"]["wall_s"]),
             "process_s": total, "statuses": statuses}
 
 
@@ -224,6 +226,44 @@ def run_inside(backend: str, spec: str, manifest: Path, work: Path, args, part_d
 class Bare:
     pre_s: float
     forward_s: float
+    images: int = 0
+    requests: int = 0
+
+
+def bare_child(backend: str, spec: str, out: str, options: dict) -> None:
+    """The bare pass in a process of its own (started like `oval label`, with the same environment): the
+    requests the run in `out` made, on its images decoded here. Prints one JSON line."""
+    import torch
+
+    torch.set_num_threads(int(options["threads"]))
+    args = argparse.Namespace(**options)
+    recs = read_records(out).to_pylist()
+    images = {p: load_rgb(p) for p in {r["rgb_path"] for r in recs}}
+    requests = workload(backend, recs, images)
+    model = load_bare(backend, spec, requests, args, options.get("part_detector"))
+    bare = bare_pass(backend, model, requests, args.device)
+    print(json.dumps({"pre_s": bare.pre_s, "forward_s": bare.forward_s, "images": len(images),
+                      "requests": len(requests), "threads": torch.get_num_threads(), "nice": os.nice(0)}))
+
+
+def bare_in_subprocess(backend: str, spec: str, out: Path, args, part_detector: str | None) -> Bare:
+    """A fresh process, as `oval label` is one: neither side inherits the other's heap or thread pools."""
+    options = {"device": args.device, "dtype": args.dtype, "batch_size": args.batch_size, "threads": args.threads,
+               "part_detector": part_detector}
+    code = ("import json, sys; from tools.bench.bench_vlm_stages import bare_child; "
+            "bare_child(sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4]))")
+    proc = subprocess.run([sys.executable, "-c", code, backend, spec, str(out), json.dumps(options)], cwd=ROOT,
+                          env=_same_env(args), capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"error: the bare pass of {spec} failed:\n{proc.stderr[-3000:]}")
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    return Bare(got["pre_s"], got["forward_s"], got["images"], got["requests"])
+
+
+def _same_env(args) -> dict[str, str]:
+    """Both sides: the worktree on the path, `--threads` torch threads, and normal priority (Ray starts its
+    workers at nice 15 unless RAY_worker_niceness says otherwise: on a busy machine that alone decides)."""
+    return {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": str(args.threads), "RAY_worker_niceness": "0"}
 
 
 def _sync(device: str) -> None:
@@ -425,20 +465,14 @@ def main() -> None:
             path = build_in_subprocess(backend, work / "models")
             spec = f"{backend}:{path}"
             built = time.perf_counter() - t0
-            insides, bares, model, requests, images = [], [], None, [], {}
+            insides, bares = [], []
             for i in range(args.repeat):  # interleaved, so a change in the machine's load hits both sides
                 insides.append(run_inside(backend, spec, manifest, work / str(i), args,
                                           part_detector if backend == "sam" else None))
-                if model is None:
-                    recs = insides[0]["records"]
-                    images = {p: load_rgb(p) for p in {r["rgb_path"] for r in recs}}
-                    requests = workload(backend, recs, images)
-                    model = load_bare(backend, spec, requests, args, part_detector)
-                bares.append(bare_pass(backend, model, requests, args.device))
-            del model
+                bares.append(bare_in_subprocess(backend, spec, insides[0]["out"], args, part_detector))
             inside = min(insides, key=lambda x: x["stage_s"])
             bare = min(bares, key=lambda b: b.pre_s + b.forward_s)
-            n = len(images)
+            n, requests = bare.images, range(bare.requests)
             bare_s = bare.pre_s + bare.forward_s
             row = {
                 "backend": backend, "params_M": param_count(path), "images": n, "requests": len(requests),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import re
 from collections import Counter
 from pathlib import Path
@@ -18,7 +19,7 @@ from pipeline.config import load_config
 from pipeline.run import label
 from schemas.rle import decode_mask
 from schemas.vocab import UMD_CATEGORIES, umd_tasks
-from storage.run_folder import read_records
+from storage.run_folder import load_run_json, read_records
 from tests.helpers.umd_data import gt_mask, make_umd
 from tools.audit import build_report
 from tools.export.coco import export_coco
@@ -98,3 +99,51 @@ def test_report_of_an_llm_run_shows_its_prompts(ray_local, tmp_path: Path, monke
     assert f"{len(keys)} of {len(keys)} keys found" in html
     assert html.count('<details class="prompt">') == len(keys)
     assert "Your task is to" in html and "LLM: grounding_usage" in html
+
+
+def _centres_px(grasps: list[dict], intrinsics: list[float]) -> list[tuple[int, int]]:
+    fx, fy, cx, cy = intrinsics[:4]
+    return [(round(fx * g["translation"][0] / g["translation"][2] + cx),
+             round(fy * g["translation"][1] / g["translation"][2] + cy)) for g in grasps]
+
+
+def test_a_corrected_mask_gets_grasps_planned_on_it(run_dir: Path, tmp_path: Path) -> None:
+    """`oval import coco` with one mask cut to its left half: that record's grasps are planned again, on the
+    half, with the run's antipodal planner; `--no-regrasp` leaves it without grasps (never the old ones)."""
+    from pycocotools import mask as mask_utils
+    from typer.testing import CliRunner
+
+    from tools.cli import app
+
+    records = {(r["item_id"], r["task"]): r for r in read_records(run_dir).to_pylist()}
+    path = tmp_path / "coco.json"
+    export_coco(run_dir, path)
+    data = json.loads(path.read_text(encoding="utf-8"))
+    items = {img["id"]: img["item_id"] for img in data["images"]}
+    ann = next(a for a in data["annotations"] if len(records[(items[a["image_id"]], a["task"])]["grasps"]) >= 2)
+    rec = records[(items[ann["image_id"]], ann["task"])]
+    old = decode_mask(rec["mask"])
+    cols = np.nonzero(old.any(axis=0))[0]
+    split = int(np.median(cols))
+    half = old.copy()
+    half[:, split:] = False
+    ann["segmentation"]["counts"] = mask_utils.encode(np.asfortranarray(half.astype(np.uint8)))["counts"].decode()
+    path.write_text(json.dumps(data), encoding="utf-8")
+    runner = CliRunner()
+    res = runner.invoke(app, ["import", "coco", str(path), "--run", str(run_dir), "-o", str(tmp_path / "rev")])
+    assert res.exit_code == 0, res.output
+    assert "grasps of the 1 corrected records: planned on the new masks" in res.output
+    got = {(r["item_id"], r["task"]): r for r in read_records(tmp_path / "rev").to_pylist()}
+    fixed = got[(rec["item_id"], rec["task"])]
+    assert fixed["review"]["decision"] == "corrected" and np.array_equal(decode_mask(fixed["mask"]), half)
+    assert fixed["grasps"] and fixed["grasps"] != rec["grasps"] and fixed["grasp_frame"] == rec["grasp_frame"]
+    assert all(u < split + 3 for u, _ in _centres_px(fixed["grasps"], rec["intrinsics"]))  # on the new half
+    others = [k for k in got if k != (rec["item_id"], rec["task"])]
+    assert all(got[k]["grasps"] == records[k]["grasps"] for k in others)  # untouched
+    assert load_run_json(tmp_path / "rev")["review"]["regrasped"] == 1
+
+    res = runner.invoke(app, ["import", "coco", str(path), "--run", str(run_dir), "-o", str(tmp_path / "rev2"),
+                              "--no-regrasp"])
+    assert res.exit_code == 0 and "none (planned on the old masks)" in res.output
+    bare = {(r["item_id"], r["task"]): r for r in read_records(tmp_path / "rev2").to_pylist()}
+    assert bare[(rec["item_id"], rec["task"])]["grasps"] == [] and bare[(rec["item_id"], rec["task"])]["status"] == "ok"

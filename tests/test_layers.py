@@ -24,7 +24,8 @@ ALLOWED: dict[str, set[str]] = {
     "tools/score": RUN_READERS,
     "tools/audit": RUN_READERS,
     "tools/export": RUN_READERS,
-    "tools/review": RUN_READERS | {"tools/export"},
+    "tools/review": RUN_READERS | {"tools/export", "tools/regrasp"},
+    "tools/regrasp": {"schemas", "stages", "storage"},  # grasps for corrected masks: the grasp stage's code
     "tools/synth": RUN_READERS,
     "tools/errors": {"storage", "manifests"},
     "tools/progress": set(),

@@ -4,13 +4,15 @@ A corrected mask replaces the record's (status `ok`, mask_score 1: a person drew
 to the record's mask is an acceptance, and an empty one a rejection; a rejected record gets status
 `rejected` and loses its mask and grasps (it is no label any more; OUT still holds them); accepted,
 needs-fix and unreviewed records keep their status and mask. Every record gets a `review` struct saying
-what decided. Grasps are not recomputed for a corrected mask.
+what decided. A corrected record's grasps were planned on the old mask: they are dropped, and planned
+anew on the reviewer's mask when `regrasp` is given (tools/regrasp.py: the run's grasp backend).
 """
 
 from __future__ import annotations
 
 import datetime as dt
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -72,8 +74,10 @@ def _share(n: int, d: int) -> float | None:
     return round(n / d, 4) if d else None
 
 
-def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Key, Verdict], what: str) -> dict:
-    """Write REVIEWED from OUT's `table` and the verdicts; returns the review summary put into run.json."""
+def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Key, Verdict], what: str,
+                   regrasp: Callable[[list[dict[str, Any]]], None] | None = None) -> dict:
+    """Write REVIEWED from OUT's `table` and the verdicts; returns the review summary put into run.json.
+    `regrasp` plans grasps on the corrected masks (in place, on record dicts); without it they have none."""
     check_target(run, reviewed)
     keys = keys_of(table)
     known = set(keys)
@@ -86,6 +90,9 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
     errors = table.column("error").to_pylist()
     scores = table.column("mask_score").to_pylist()
     grasps = table.column("grasps").to_pylist()
+    frames = table.column("grasp_frame").to_pylist()
+    world = table.column("world_from_camera").to_pylist()
+    corrected: list[int] = []  # rows whose mask the review replaced: their old grasps are stale
     sizes = list(zip(table.column("image_height").to_pylist(), table.column("image_width").to_pylist(), strict=True))
     review: list[dict[str, Any]] = []
     counts: Counter = Counter()
@@ -114,6 +121,8 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
                 union = np.logical_or(old, v.mask).sum()
                 ious.append(float(np.logical_and(old, v.mask).sum() / union) if union else 1.0)
                 masks[i], status[i], errors[i], scores[i] = encode_mask(v.mask), Status.OK.value, None, 1.0
+                grasps[i], frames[i], world[i] = [], None, None
+                corrected.append(i)
         if decision == "rejected":  # no longer a label: no exporter or scorer may take its mask or grasps
             status[i], masks[i], scores[i], grasps[i] = Status.REJECTED.value, None, None, []
             errors[i] = f"rejected in review ({v.source})" + (f": {v.note}" if v.note else "")
@@ -121,6 +130,14 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
         review.append(
             {"source": v.source, "decision": decision, "annotator": v.annotator, "time": v.time, "note": v.note}
         )
+    if regrasp is not None and corrected:
+        rows = table.take(corrected).to_pylist()
+        for row, i in zip(rows, corrected, strict=True):
+            row["mask"] = masks[i]
+        regrasp(rows)
+        for row, i in zip(rows, corrected, strict=True):
+            grasps[i], frames[i], world[i] = row["grasps"], row["grasp_frame"], row["world_from_camera"]
+            status[i], errors[i] = row["status"], row["error"]
     out = table
     for name, values in (
         ("mask", masks),
@@ -128,6 +145,8 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
         ("error", errors),
         ("mask_score", scores),
         ("grasps", grasps),
+        ("grasp_frame", frames),
+        ("world_from_camera", world),
         ("review", review),
     ):
         col = RECORD_SCHEMA.field(name)
@@ -144,6 +163,8 @@ def write_reviewed(run: Path, reviewed: Path, table: pa.Table, verdicts: dict[Ke
         "reviewed": sum(counts.get(d, 0) for d in DECISIONS),
         "accepted_share": _share(counts.get("accepted", 0), sum(counts.get(d, 0) for d in DECISIONS)),
         "corrected_mean_iou": round(float(np.mean(ious)), 4) if ious else None,
+        # The corrected records' grasps: planned anew on the reviewer's masks, or dropped.
+        "regrasped": len(corrected) if regrasp is not None else 0,
     }
     run_json = load_run_json(run) or {}
     run_json["review"] = summary

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from storage.errors import InputError, RunError
+from storage.run_folder import load_run_json
 from tools.review.apply import keys_of, load_run, write_reviewed
 from tools.review.coco import read_coco
 from tools.review.decisions import read_decisions
@@ -29,8 +30,23 @@ DestOpt = Annotated[
 ]
 
 
-def _run(kind: str, file: Path, run: Path, dest: Path) -> None:
+RegraspOpt = Annotated[
+    bool,
+    typer.Option(
+        "--regrasp/--no-regrasp",
+        help="Plan grasps on corrected masks with the run's grasp backend (else they have none: the run's "
+        "grasps were planned on the old mask).",
+    ),
+]
+
+
+def _run(kind: str, file: Path, run: Path, dest: Path, regrasp: bool = True) -> None:
     try:
+        planner = None
+        if regrasp:
+            from tools.regrasp import grasp_planner_of  # the grasp stage's code: only when it plans
+
+            planner = grasp_planner_of(load_run_json(run))
         table = load_run(run)
         if kind == "label-studio":
             verdicts = read_label_studio(file)
@@ -39,12 +55,16 @@ def _run(kind: str, file: Path, run: Path, dest: Path) -> None:
             verdicts = read_coco(file, had)
         else:
             verdicts = read_decisions(file)
-        summary = write_reviewed(run, dest, table, verdicts, f"{kind}:{file.name}")
+        summary = write_reviewed(run, dest, table, verdicts, f"{kind}:{file.name}", planner)
     except (RunError, InputError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     counts = ", ".join(f"{k} {v}" for k, v in summary["counts"].items())
     typer.echo(f"{dest}: {table.num_rows} records ({counts})")
+    fixed = summary["counts"].get("corrected", 0)
+    if fixed:
+        typer.echo(f"grasps of the {fixed} corrected records: "
+                   + ("planned on the new masks" if summary["regrasped"] else "none (planned on the old masks)"))
 
 
 @app.command("label-studio")
@@ -52,6 +72,7 @@ def label_studio(
     export: Annotated[Path, typer.Argument(help="The project's JSON export.", show_default=False)],
     run: RunOpt,
     output: DestOpt,
+    regrasp: RegraspOpt = True,
 ) -> None:
     """A Label Studio project export (JSON) of tasks from `oval export label-studio`.
 
@@ -59,7 +80,7 @@ def label_studio(
 
         oval import label-studio project-1.json --run runs/umd -o runs/umd-reviewed
     """
-    _run("label-studio", export, run, output)
+    _run("label-studio", export, run, output, regrasp)
 
 
 @app.command("coco")
@@ -67,6 +88,7 @@ def coco(
     file: Annotated[Path, typer.Argument(help="The edited COCO file.", show_default=False)],
     run: RunOpt,
     output: DestOpt,
+    regrasp: RegraspOpt = True,
 ) -> None:
     """A COCO file from `oval export coco`, edited (images carry item_id, annotations task).
 
@@ -76,7 +98,7 @@ def coco(
 
         oval import coco fixed.json --run runs/umd -o runs/umd-reviewed
     """
-    _run("coco", file, run, output)
+    _run("coco", file, run, output, regrasp)
 
 
 @app.command("decisions")

@@ -22,6 +22,7 @@ from storage.keys import digests, repeated
 _LIST_COLUMNS = ("objects", "tasks", "intrinsics")
 # A Parquet reader holds one row group at a time: small ones keep a scan's memory flat (scan_manifest).
 MANIFEST_ROW_GROUP = 16_384
+MAX_LINE_CHARS = 1 << 20  # one JSONL row: a longer line is refused before it is parsed
 
 
 def _split_list(value: Any, path: Path, line: int, column: str) -> Any:
@@ -45,10 +46,27 @@ def _split_list(value: Any, path: Path, line: int, column: str) -> Any:
     return parts
 
 
-def _rows_from_text(path: Path) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
+def _rows_from_text(path: Path) -> Iterator[dict[str, Any]]:
+    """The rows of a JSONL or CSV manifest, one at a time (each with its file line as `__line__`)."""
     if path.suffix.lower() in (".jsonl", ".ndjson"):
-        for n, line in enumerate(path.read_text().splitlines(), start=1):
+        yield from _jsonl_rows(path)
+    else:
+        yield from _csv_rows(path)
+
+
+def _jsonl_rows(path: Path) -> Iterator[dict[str, Any]]:
+    with path.open(encoding="utf-8", newline="") as fh:
+        n = 0
+        while True:
+            n += 1
+            try:
+                line = fh.readline(MAX_LINE_CHARS + 1)
+            except UnicodeDecodeError as exc:
+                raise ManifestError(f"{path}:{n}: not UTF-8 text: {exc}") from exc
+            if not line:
+                return
+            if len(line) > MAX_LINE_CHARS:
+                raise ManifestError(f"{path}:{n}: a line of over {MAX_LINE_CHARS:,} characters is no manifest row")
             if not line.strip():
                 continue
             try:
@@ -58,24 +76,20 @@ def _rows_from_text(path: Path) -> list[dict[str, Any]]:
             if not isinstance(obj, dict):
                 raise ManifestError(f"{path}:{n}: expected a JSON object, got {type(obj).__name__}")
             obj["__line__"] = n
-            rows.append(obj)
-    else:
-        rows = _csv_rows(path)
-    return rows
+            yield obj
 
 
-def _csv_rows(path: Path) -> list[dict[str, Any]]:
+def _csv_rows(path: Path) -> Iterator[dict[str, Any]]:
     """CSV rows as dicts; a row with more or fewer cells than the header (e.g. an unclosed quote) is an
     error naming its line."""
     import csv
 
-    rows: list[dict[str, Any]] = []
     with path.open(newline="") as fh:
         reader = csv.reader(fh)
         try:
             header = next(reader, None)
             if header is None:
-                return rows
+                return
             start = reader.line_num + 1
             for cells in reader:
                 line, start = start, reader.line_num + 1
@@ -88,10 +102,21 @@ def _csv_rows(path: Path) -> list[dict[str, Any]]:
                     )
                 rec: dict[str, Any] = {k: (v if v != "" else None) for k, v in zip(header, cells, strict=True)}
                 rec["__line__"] = line
-                rows.append(rec)
+                yield rec
         except csv.Error as exc:
             raise ManifestError(f"{path}:{reader.line_num}: malformed CSV: {exc}") from exc
-    return rows
+
+
+def _text_batches(path: Path, batch_rows: int) -> Iterator[pa.Table]:
+    """A CSV or JSONL manifest as typed tables of up to `batch_rows` rows, parsed as it is read."""
+    chunk: list[dict[str, Any]] = []
+    for row in _rows_from_text(path):
+        chunk.append(row)
+        if len(chunk) >= batch_rows:
+            yield _coerce(chunk, path)
+            chunk = []
+    if chunk:
+        yield _coerce(chunk, path)
 
 
 def _coerce(rows: list[dict[str, Any]], path: Path) -> pa.Table:
@@ -205,7 +230,7 @@ def read_manifest(path: str | Path) -> pa.Table:
         except (pa.ArrowInvalid, OSError) as exc:
             raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
     elif suffix in (".csv", ".jsonl", ".ndjson"):
-        table = _coerce(_rows_from_text(p), p)
+        table = _coerce(list(_rows_from_text(p)), p)
     else:
         raise ManifestError(f"{p}: unknown manifest format {suffix!r} (use .parquet, .csv or .jsonl)")
     table = validate(table, p)
@@ -216,35 +241,23 @@ def read_manifest(path: str | Path) -> pa.Table:
 
 def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table]:
     """The manifest of `read_manifest` in validated, path-resolved batches of up to `batch_rows` rows, so that
-    a reader's memory does not grow with the manifest: a Parquet manifest is read a batch at a time (CSV
-    and JSONL are parsed whole, then cut). A duplicate item id across batches is found from 16-byte
-    digests of the ids seen (storage/keys.py) and raised after the last batch: consume the whole scan
-    before acting on it."""
+    a reader's memory does not grow with the manifest: Parquet is read a batch at a time, CSV and JSONL are
+    parsed as they are read. A duplicate item id across batches is found from 16-byte digests of the ids
+    seen (storage/keys.py) and raised after the last batch: consume the whole scan before acting on it."""
     p = _location(path)
-    if file_suffix(p) != ".parquet":
-        table = read_manifest(p)
-        for start in range(0, len(table), batch_rows):
-            yield table.slice(start, batch_rows)
-        return
     if not is_file(p):
         raise ManifestError(f"manifest not found: {p}")
-    try:
-        reader = pq.ParquetFile(open_input(p))
-        batches = reader.iter_batches(batch_size=batch_rows)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+    suffix = file_suffix(p)
+    if is_uri(p) and suffix != ".parquet":
+        raise ManifestError(f"{p}: a manifest in object storage must be Parquet")
+    if suffix not in (".csv", ".jsonl", ".ndjson", ".parquet"):
+        raise ManifestError(f"{p}: unknown manifest format {suffix!r} (use .parquet, .csv or .jsonl)")
     seen: list[np.ndarray] = []
     row = 1
-    while True:
-        try:
-            batch = next(batches, None)
-        except (pa.ArrowInvalid, OSError) as exc:
-            raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
-        if batch is None:
-            break
-        if batch.num_rows == 0:
+    for raw in _raw_batches(p, batch_rows):
+        if raw.num_rows == 0:
             continue
-        table = validate(pa.Table.from_batches([batch]), p, first_row=row)
+        table = validate(raw, p, first_row=row)
         seen.append(digests(table.column("item_id").to_pylist()))
         row += table.num_rows
         yield _resolve_paths(table, parent(p))
@@ -254,12 +267,35 @@ def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table
         _raise_duplicate(p, batch_rows)
 
 
+def _raw_batches(p: Path | str, batch_rows: int) -> Iterator[pa.Table]:
+    """The manifest's rows as read, before validation, up to `batch_rows` a table."""
+    if file_suffix(p) == ".parquet":
+        return _parquet_batches(p, batch_rows)
+    return _text_batches(Path(p), batch_rows)
+
+
+def _parquet_batches(p: Path | str, batch_rows: int) -> Iterator[pa.Table]:
+    try:
+        reader = pq.ParquetFile(open_input(p))
+        batches = reader.iter_batches(batch_size=batch_rows)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+    while True:
+        try:
+            batch = next(batches, None)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
+        if batch is None:
+            return
+        yield pa.Table.from_batches([batch])
+
+
 def _raise_duplicate(path: Path | str, batch_rows: int) -> None:
     """Name an item id that two rows of a scanned manifest share (the rare path: a second scan)."""
     rows: dict[str, list[int]] = {}
     n = 0
-    for batch in pq.ParquetFile(open_input(path)).iter_batches(batch_size=batch_rows, columns=["item_id"]):
-        for item_id in batch.column(0).to_pylist():
+    for batch in _raw_batches(path, batch_rows):
+        for item_id in batch.column("item_id").to_pylist():
             n += 1
             rows.setdefault(item_id, []).append(n)
     dupes = {i: r for i, r in rows.items() if len(r) > 1}

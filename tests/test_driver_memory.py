@@ -3,6 +3,8 @@ keyed shards, and the summary counted one shard at a time."""
 
 from __future__ import annotations
 
+import json
+
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -105,3 +107,45 @@ def test_resume_keys_and_the_summary_are_read_a_shard_at_a_time(tmp_path):
     assert stats["records"] == 3 and stats["items"] == 2
     assert stats["by_status"] == {"no_mask": 1, "ok": 2}
     assert stats["by_task"] == {"cut": 1, "grasp": 2} and stats["by_object"] == {"knife": 3}
+
+
+@pytest.mark.parametrize("fmt", ["csv", "jsonl"])
+def test_text_manifests_are_scanned_as_read(tmp_path, fmt):
+    """CSV and JSONL are parsed a batch at a time (a generator, not the whole file first): batches of the
+    asked size, rows named by their file line or row in a later batch, duplicates across batches found."""
+    rows = [{"item_id": f"i{k}", "rgb_path": "x.png", "tasks": ["grasp"]} for k in range(7)]
+
+    def write(rows, name):
+        path = tmp_path / f"{name}.{fmt}"
+        if fmt == "csv":
+            path.write_text("item_id,rgb_path,tasks\n" + "".join(
+                f"{r['item_id']},{r['rgb_path']},{';'.join(r['tasks']) or ''}\n" for r in rows))
+        else:
+            path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return path
+
+    path = write(rows, "ok")
+    assert [len(b) for b in scan_manifest(path, batch_rows=3)] == [3, 3, 1]
+    assert pa.concat_tables(list(scan_manifest(path, batch_rows=3))).equals(read_manifest(path))
+    late = [dict(r) for r in rows]
+    late[6]["rgb_path"] = " "
+    scan = scan_manifest(write(late, "late"), batch_rows=3)
+    assert len(next(scan)) == 3  # parsed as read: the first batch comes before the bad last row is seen
+    line = 8 if fmt == "csv" else 7  # the CSV's header is line 1
+    with pytest.raises(ManifestError, match=rf"late\.{fmt}:{line}: empty rgb_path"):
+        list(scan)
+    bad = [dict(r) for r in rows]
+    bad[5]["item_id"] = "i1"
+    with pytest.raises(ManifestError, match=r"'i1' at rows \[2, 6\]"):
+        list(scan_manifest(write(bad, "dup"), batch_rows=2))
+
+
+def test_an_overlong_jsonl_line_is_refused_before_it_is_parsed(tmp_path, monkeypatch):
+    import manifests.io as mio
+
+    monkeypatch.setattr(mio, "MAX_LINE_CHARS", 100)
+    path = tmp_path / "long.jsonl"
+    path.write_text('{"item_id": "a", "rgb_path": "x.png", "tasks": ["grasp"]}\n'
+                    + json.dumps({"item_id": "b", "rgb_path": "y" * 200, "tasks": ["grasp"]}) + "\n")
+    with pytest.raises(ManifestError, match=r"long\.jsonl:2: a line of over 100 characters"):
+        list(scan_manifest(path))

@@ -134,8 +134,10 @@ def open_staging(out: str | Path) -> Path:
     """A new, empty staging folder for this run's shards. Called under the run lock: every staging folder
     of an earlier (killed) run is deleted first, with whatever its late workers wrote there."""
     folder = RunFolder(out)
-    if folder.staging.exists():
-        shutil.rmtree(folder.staging)
+    if folder.staging.is_symlink() or folder.staging.is_file():
+        folder.staging.unlink()  # a link is removed, never followed
+    elif folder.staging.exists():
+        shutil.rmtree(folder.staging)  # links inside are removed as links
     staging = folder.staging / uuid.uuid4().hex
     staging.mkdir(parents=True)
     return staging

@@ -67,3 +67,20 @@ def test_a_killed_runs_staging_folder_does_not_block_a_fresh_start(tmp_path):
     (out / "run.json").write_text("{}")
     with pytest.raises(RunError, match="not empty"):
         check_out_dir(out, resume=False)
+
+
+def test_a_staging_link_in_a_hostile_run_folder_is_never_followed(tmp_path):
+    outside = tmp_path / "home"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("mine")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".staging").symlink_to(outside, target_is_directory=True)
+    staging = open_staging(out)
+    assert (outside / "keep.txt").read_text() == "mine" and staging.parent == out / ".staging"
+    assert not (out / ".staging").is_symlink()
+    inner = tmp_path / "out2"
+    open_staging(inner)
+    (inner / ".staging" / "link").symlink_to(outside, target_is_directory=True)
+    open_staging(inner)
+    assert (outside / "keep.txt").exists()

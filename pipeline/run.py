@@ -5,6 +5,10 @@ OUT's lock, then runs the steps: clear temp shards and write what is left to do 
 (pipeline/todo.py) -> start or join Ray -> start the run's grounder actor -> run the Ray Data plan, whose
 last stage group writes the shards, under a progress bar -> stop the grounder -> write run.json from the
 records on disk (pipeline/summary.py). The driver never holds the manifest as rows nor any record.
+
+OUT may be an `s3://` URI: the run folder's functions take it as they take a path (storage/run_folder.py,
+storage/objects.py), and the lock is a lock object made with a conditional put (storage/object_lock.py).
+Such a run keeps its prompt store out of OUT: the user-level store (docs/scale.md, "Where OUT lives").
 """
 
 from __future__ import annotations
@@ -31,10 +35,13 @@ from stages.ground.base import Grounder
 from storage.errors import RunError, SpecError
 from storage.fs import is_uri
 from storage.keys import KeySet
+from storage.object_lock import object_run_lock
+from storage.objects import ObjectPath
 from storage.run_folder import (
     LOCK_FILE,
     STAGING_DIR,
     TODO_DIR,
+    Location,
     RunFolder,
     backends_on_disk,
     close_staging,
@@ -82,7 +89,7 @@ def check_retry(retry: frozenset[str] | set[str], resume: bool) -> frozenset[str
     return retry
 
 
-def retry_keys(out: Path, manifest: str | Path, rows: int, statuses: frozenset[str]) -> set[tuple[str, str]]:
+def retry_keys(out: Location, manifest: str | Path, rows: int, statuses: frozenset[str]) -> set[tuple[str, str]]:
     """The records of these statuses that this run makes again (among the manifest's first `rows` rows): the
     candidates come from the records on disk, the manifest is scanned in batches, never held whole."""
     candidates = records_to_retry(out, statuses)
@@ -99,7 +106,7 @@ def retry_keys(out: Path, manifest: str | Path, rows: int, statuses: frozenset[s
     return found
 
 
-def check_out_dir(out: Path, resume: bool) -> None:
+def check_out_dir(out: Location, resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise RunError(f"output {out} exists and is not a directory")
     # The lock and a killed run's part files are no records: such an OUT may start afresh.
@@ -107,7 +114,7 @@ def check_out_dir(out: Path, resume: bool) -> None:
         raise RunError(f"output {out} is not empty: pass --resume to continue that run (it is never overwritten)")
 
 
-def check_same_backends(out: Path, config: RunConfig) -> None:
+def check_same_backends(out: Location, config: RunConfig) -> None:
     """--resume continues a run; records of other backends would be mixed in silently, so refuse. The
     shards themselves are the evidence (each record names its backends), run.json only a second witness:
     a lost run.json cannot let a resume mix backends."""
@@ -127,9 +134,28 @@ def _changes(before: dict[str, Any], now: dict[str, str]) -> str:
     return ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in now if before.get(k) != now.get(k))
 
 
+def object_out(out: str, config: RunConfig) -> ObjectPath:
+    """OUT in object storage: an s3:// prefix inside a bucket (the lock needs S3's conditional put), and
+    a run whose prompt store is not OUT/prompt-store (a diskcache needs a file system)."""
+    if not out.startswith("s3://"):
+        raise RunError(f"output {out}: a run folder in object storage must be an s3:// URI (its run lock is an "
+                       "S3 conditional put); other file systems: a local or shared (NFS) folder")
+    if "/" not in out.removeprefix("s3://").strip("/"):
+        raise RunError(f"output {out}: name a prefix inside the bucket, e.g. {out.rstrip('/')}/run1")
+    store = config.grounding.options.get("store")
+    if isinstance(store, str) and store.strip().lower() == "out":
+        raise SpecError(f'[grounding] store = "out" keeps the prompt store in OUT, which is in object storage '
+                        f"({out}): leave store unset (the user-level store) or name a local folder")
+    return ObjectPath(out)
+
+
 @contextmanager
-def run_lock(out: Path) -> Iterator[None]:
+def run_lock(out: Location) -> Iterator[None]:
     """One run writes an OUT at a time (a second one would delete the first one's temp shards)."""
+    if isinstance(out, ObjectPath):
+        with object_run_lock(RunFolder(out).lock, uuid.uuid4().hex, str(out)):
+            yield
+        return
     with open(RunFolder(out).lock, "w") as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -142,13 +168,18 @@ def run_lock(out: Path) -> Iterator[None]:
 class LabelRun:
     """One `oval label` after its checks: what the steps below read, and the report they fill in."""
 
-    out: Path
+    out: Location  # a local folder, or a prefix in object storage
     config: RunConfig
     resources: dict[str, Resources]  # per stage, from the built backends
     todo: Todo  # the part files of manifest rows (with only their tasks) that have no record yet
-    staging: Path  # where the workers write this run's shards before the driver commits them
+    staging: Location  # where the workers write this run's shards before the driver commits them
     show_progress: bool
     report: RunReport
+
+    @property
+    def out_arg(self) -> Path | str:
+        """OUT as the stage builders take it: a path, or the URI."""
+        return str(self.out) if isinstance(self.out, ObjectPath) else self.out
 
 
 def label(
@@ -163,15 +194,12 @@ def label(
 
     `retry` (with `resume`): statuses whose records are labelled again (e.g. {"llm_error"} after an outage);
     their old records are removed from the shards first (storage/run_folder.py:drop_records)."""
-    if is_uri(out):
-        raise RunError(f"output {out}: a run folder in object storage is not supported yet; OUT must be a local "
-                       "or shared (NFS) folder that every worker can write (the inputs may be URIs: docs/scale.md)")
-    out = Path(out).resolve()
     config = with_absolute_paths(copy.deepcopy(config))
+    out = object_out(str(out), config) if is_uri(out) else Path(out).resolve()
     retry = check_retry(retry, resume)
     check_out_dir(out, resume)
     rows = count_manifest(manifest_path, config.run.limit)
-    resources = validate_backends(config, out)
+    resources = validate_backends(config, str(out) if isinstance(out, ObjectPath) else out)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
         if resume:
@@ -204,7 +232,7 @@ def label(
         return finish(run)
 
 
-def items_to_label(out: Path, manifest: str | Path, rows: int, config: RunConfig, resume: bool) -> Todo:
+def items_to_label(out: Location, manifest: str | Path, rows: int, config: RunConfig, resume: bool) -> Todo:
     """Clear a killed run's temp shards and parts; write the first `rows` manifest rows (and of each only
     the tasks) without a record yet as the run's part files."""
     RunFolder(out).remove_temp_files()
@@ -242,7 +270,7 @@ def run_grounder(run: LabelRun) -> Iterator[Grounder | None]:
     from pipeline.grounder_actor import RemoteGrounder, grounder_info, start_grounder_actor, stop_grounder_actor
 
     actor = start_grounder_actor(uuid.uuid4().hex[:12], run.config.grounding.backend,
-                                 grounder_options(run.config), run_context(run.config, run.out))
+                                 grounder_options(run.config), run_context(run.config, run.out_arg))
     try:
         yield RemoteGrounder(actor)
     finally:
@@ -262,7 +290,7 @@ def write_records(run: LabelRun, grounder: Grounder | None) -> None:
     with record_bar(run.todo.tasks, run.show_progress) as advance:
         if not run.todo.items:
             return
-        plan = build_dataset(run.todo, run.config, run.out, run.staging, run.resources, grounder)
+        plan = build_dataset(run.todo, run.config, run.out_arg, run.staging, run.resources, grounder)
         for batch in written_shards(plan):
             for name in batch.column("shard").to_pylist():
                 commit_shard(run.out, run.staging, name)

@@ -1,6 +1,9 @@
 """What a run labels, kept off the driver's heap: the manifest is scanned in batches, and the rows (with only
 their tasks) that have no record yet are written as part files under OUT/.todo/, which the workers read.
 
+OUT may be in object storage (storage/objects.py): then each part is one object, written whole, and the
+workers read it through storage/fs.py.
+
 The driver holds one batch of the manifest at a time, the digests of the keys already written
 (`--resume`, 16 bytes a record) and the list of part files; never the manifest as rows.
 """
@@ -8,7 +11,6 @@ The driver holds one batch of the manifest at a time, the digests of the keys al
 from __future__ import annotations
 
 import math
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,8 +19,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from manifests.io import scan_manifest
+from storage.fs import is_uri
 from storage.keys import KeySet, key_digests
-from storage.run_folder import RunFolder
+from storage.objects import ObjectPath, write_whole
+from storage.run_folder import RunFolder, remove_tree
 
 SCAN_ROWS = 4096  # manifest rows per batch the driver reads
 MAX_PART_ROWS = 4096
@@ -70,7 +74,7 @@ def left_to_do(table: pa.Table, done: KeySet) -> pa.Table:
 
 
 def clear_todo(out: str | Path) -> None:
-    shutil.rmtree(RunFolder(out).todo, ignore_errors=True)
+    remove_tree(RunFolder(out).todo)
 
 
 def write_todo(out: str | Path, manifest: str | Path, rows: int, done: KeySet, batch_size: int,
@@ -86,7 +90,11 @@ def write_todo(out: str | Path, manifest: str | Path, rows: int, done: KeySet, b
 
     def flush(tables: list[pa.Table]) -> None:
         path = folder / f"part-{len(parts):06d}.parquet"
-        pq.write_table(pa.concat_tables(tables), path)
+        table = pa.concat_tables(tables)
+        if isinstance(path, ObjectPath):
+            write_whole(path, lambda fh: pq.write_table(table, fh))
+        else:
+            pq.write_table(table, path)
         parts.append(str(path))
 
     for batch in scan_manifest(manifest, SCAN_ROWS):
@@ -112,4 +120,11 @@ def write_todo(out: str | Path, manifest: str | Path, rows: int, done: KeySet, b
 
 def read_part(batch: dict) -> pa.Table:
     """Ray Data: a block of part paths -> their manifest rows (run by a worker, not the driver)."""
-    return pa.concat_tables([pq.read_table(p) for p in batch["part"]])
+    return pa.concat_tables([_read_part_file(str(p)) for p in batch["part"]])
+
+
+def _read_part_file(path: str) -> pa.Table:
+    if not is_uri(path):
+        return pq.read_table(path)
+    with ObjectPath(path).open_input() as fh:
+        return pq.read_table(fh)

@@ -25,6 +25,13 @@ in a process group of its own: when the driver is killed, a worker may still fin
 its shard seconds later, while the next `--resume` is already planning. Such a late shard lands in its
 dead run's staging folder, which the next run deletes unread (`open_staging`), so it can never add a
 record the next run also makes.
+
+OUT may also be a URI (`s3://bucket/out`): then every location here is a storage.objects.ObjectPath, which
+has the part of pathlib.Path's interface this module uses, over pyarrow.fs. The functions are the same;
+what differs is how a file is written (`_write`: a local temp file + fsync + rename, or one upload of an
+object that is whole or absent), how a folder is removed (`remove_tree`), and that staging folders do not
+exist apart from their objects (see open_staging). The run lock is pipeline/run.py's (storage/object_lock.py
+in object storage).
 """
 
 from __future__ import annotations
@@ -44,9 +51,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.record import RECORD_SCHEMA
-from storage.atomic import atomic_write, atomic_write_text, fsync_dir, is_temp
+from storage.atomic import atomic_write, fsync_dir, is_temp
 from storage.errors import RunError
+from storage.fs import is_uri
 from storage.keys import KeySet, key_digests
+from storage.objects import ObjectPath, write_whole
 
 RECORDS_DIR = "records"
 RUN_JSON = "run.json"
@@ -59,49 +68,79 @@ SHARD_PREFIX = "shard-"
 SHARD_GLOB = f"{SHARD_PREFIX}*.parquet"
 KEY_COLUMNS = ("item_id", "task")
 REQUIRED_COLUMNS = ("item_id", "task", "status")
+MAX_RUN_JSON_BYTES = 16 << 20  # run.json read from object storage: 16 MiB at most (a summary, not data)
+
+Location = Path | ObjectPath  # a local file or folder, or one in object storage
+
+
+def location(path: str | Path | ObjectPath) -> Location:
+    """A local path as a Path, a URI as an ObjectPath."""
+    if isinstance(path, ObjectPath):
+        return path
+    return ObjectPath(path) if is_uri(path) else Path(path)
+
+
+def _write(path: Location, write: Callable[[Any], None], parents: bool = True) -> Location:
+    """The file whole or absent: locally a temp file, fsync and rename (storage/atomic.py); in object
+    storage one upload of what `write` made in memory."""
+    if isinstance(path, ObjectPath):
+        return write_whole(path, write)
+    return atomic_write(path, write, parents=parents)
+
+
+def remove_tree(path: Location) -> None:
+    """Remove a folder and everything in it (nothing when it is absent)."""
+    if isinstance(path, ObjectPath):
+        path.remove_tree()
+    else:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @dataclass(frozen=True)
 class RunFolder:
     """Where each part of a run lives; no I/O until asked."""
 
-    root: Path
+    root: Location
 
-    def __init__(self, root: str | Path):
-        object.__setattr__(self, "root", Path(root))
+    def __init__(self, root: str | Path | ObjectPath):
+        object.__setattr__(self, "root", location(root))
 
     @property
-    def records(self) -> Path:
+    def in_object_storage(self) -> bool:
+        return isinstance(self.root, ObjectPath)
+
+    @property
+    def records(self) -> Location:
         return self.root / RECORDS_DIR
 
     @property
-    def run_json(self) -> Path:
+    def run_json(self) -> Location:
         return self.root / RUN_JSON
 
     @property
-    def lock(self) -> Path:
+    def lock(self) -> Location:
         return self.root / LOCK_FILE
 
     @property
-    def prompt_store(self) -> Path:
+    def prompt_store(self) -> Location:
         return self.root / PROMPT_STORE_DIR
 
     @property
-    def quarantine(self) -> Path:
+    def quarantine(self) -> Location:
         return self.root / QUARANTINE_DIR
 
     @property
-    def todo(self) -> Path:
+    def todo(self) -> Location:
         return self.root / TODO_DIR
 
     @property
-    def staging(self) -> Path:
+    def staging(self) -> Location:
         return self.root / STAGING_DIR
 
-    def new_shard_path(self) -> Path:
+    def new_shard_path(self) -> Location:
         return self.records / f"{SHARD_PREFIX}{uuid.uuid4().hex}.parquet"
 
-    def shard_paths(self) -> list[Path]:
+    def shard_paths(self) -> list[Location]:
         """The record shards, sorted by name (temp files never match)."""
         if not self.records.is_dir():
             return []
@@ -119,7 +158,7 @@ class RunFolder:
         return n
 
 
-def write_shard(out: str | Path, table: pa.Table, keyed: bool = False) -> Path:
+def write_shard(out: str | Path, table: pa.Table, keyed: bool = False) -> Location:
     """One shard, whole on disk or absent. With `keyed`, the shard's name is a digest of its (item_id,
     task) keys, so a block written twice (a worker's task retried after its write) replaces its own
     shard instead of adding its records again."""
@@ -127,13 +166,20 @@ def write_shard(out: str | Path, table: pa.Table, keyed: bool = False) -> Path:
     folder.records.mkdir(parents=True, exist_ok=True)
     typed = table.cast(RECORD_SCHEMA)
     path = folder.records / keyed_shard_name(typed) if keyed else folder.new_shard_path()
-    return atomic_write(path, lambda fh: pq.write_table(typed, fh))
+    return _write(path, lambda fh: pq.write_table(typed, fh))
 
 
-def open_staging(out: str | Path) -> Path:
+def open_staging(out: str | Path) -> Location:
     """A new, empty staging folder for this run's shards. Called under the run lock: every staging folder
-    of an earlier (killed) run is deleted first, with whatever its late workers wrote there."""
+    of an earlier (killed) run is deleted first, with whatever its late workers wrote there.
+
+    In object storage a prefix cannot be deleted so that a later write into it fails: a late worker's
+    shard lands under its dead run's prefix all the same. It is never a record either: the driver commits
+    only the names its own workers report, from its own run's prefix, and the next run deletes the rest."""
     folder = RunFolder(out)
+    if folder.in_object_storage:
+        folder.staging.remove_tree()
+        return folder.staging / uuid.uuid4().hex
     if folder.staging.exists():
         shutil.rmtree(folder.staging)
     staging = folder.staging / uuid.uuid4().hex
@@ -143,7 +189,10 @@ def open_staging(out: str | Path) -> Path:
 
 def close_staging(staging: str | Path) -> None:
     """Remove this run's staging folder (what is left there was never committed)."""
-    staging = Path(staging)
+    staging = location(staging)
+    if isinstance(staging, ObjectPath):
+        staging.remove_tree()
+        return
     shutil.rmtree(staging, ignore_errors=True)
     try:
         staging.parent.rmdir()
@@ -151,22 +200,25 @@ def close_staging(staging: str | Path) -> None:
         pass  # not empty or gone: the next run's open_staging clears it
 
 
-def write_staged_shard(staging: str | Path, table: pa.Table) -> Path:
+def write_staged_shard(staging: str | Path, table: pa.Table) -> Location:
     """A worker's shard, whole, in the run's staging folder, named by its keys (a batch written twice, by
     a retried task, replaces its own file). The folder is never created here: a late worker of a killed
     run, whose folder the next run has deleted, fails instead of writing."""
     typed = table.cast(RECORD_SCHEMA)
-    return atomic_write(Path(staging) / keyed_shard_name(typed), lambda fh: pq.write_table(typed, fh),
-                        parents=False)
+    return _write(location(staging) / keyed_shard_name(typed), lambda fh: pq.write_table(typed, fh),
+                  parents=False)
 
 
-def commit_shard(out: str | Path, staging: str | Path, name: str) -> Path:
-    """Put a staged shard into records/ (a rename; only the driver that holds the lock calls this)."""
+def commit_shard(out: str | Path, staging: str | Path, name: str) -> Location:
+    """Put a staged shard into records/ (a rename, in object storage a copy and a delete; only the driver
+    that holds the lock calls this)."""
     if "/" in name or not (name.startswith(SHARD_PREFIX) and name.endswith(".parquet")):
         raise RunError(f"{name!r} is not a shard name")
     folder = RunFolder(out)
     folder.records.mkdir(parents=True, exist_ok=True)
     path = folder.records / name
+    if isinstance(path, ObjectPath):
+        return (location(staging) / name).replace(path)
     os.replace(Path(staging) / name, path)
     fsync_dir(folder.records)
     return path
@@ -193,7 +245,7 @@ def _empty(columns: list[str] | None) -> pa.Table:
 
 @dataclass(frozen=True)
 class BadShard:
-    path: Path
+    path: Location
     reason: str
 
 
@@ -219,13 +271,19 @@ def _type_problem(schema: pa.Schema) -> str | None:
     return None
 
 
-def _read_shard(path: Path, columns: list[str] | None, required: tuple[str, ...]) -> pa.Table:
+def _read_shard(path: Location, columns: list[str] | None, required: tuple[str, ...]) -> pa.Table:
     """One shard, its columns in the record schema's types; a RunError naming it when it is unreadable
     (truncated, not Parquet), lacks a required column, or has a column of another type."""
     try:
-        schema = pq.read_schema(path)
-        cols = None if columns is None else [c for c in columns if c in schema.names]
-        table = pq.read_table(path, columns=cols)
+        if isinstance(path, ObjectPath):  # one open object: its footer, then only the columns asked for
+            with path.open_input() as fh:
+                parquet = pq.ParquetFile(fh)
+                names = parquet.schema_arrow.names
+                table = parquet.read(columns=None if columns is None else [c for c in columns if c in names])
+        else:
+            schema = pq.read_schema(path)
+            cols = None if columns is None else [c for c in columns if c in schema.names]
+            table = pq.read_table(path, columns=cols)
     except (pa.ArrowException, OSError) as exc:
         raise RunError(f"record shard {path} cannot be read: {exc}") from exc
     problem = _type_problem(table.schema)
@@ -296,7 +354,7 @@ def read_records(
 
 
 def iter_shards(out: str | Path, columns: list[str] | None = None,
-                required: tuple[str, ...] = REQUIRED_COLUMNS) -> Iterator[tuple[Path, pa.Table]]:
+                required: tuple[str, ...] = REQUIRED_COLUMNS) -> Iterator[tuple[Location, pa.Table]]:
     """Each shard of a run with its `columns` (as `read_records` reads them), one at a time, so that a
     reader's memory is one shard's, not the run's. An unreadable shard is a RunError naming it."""
     for path in RunFolder(out).shard_paths():
@@ -392,7 +450,7 @@ def drop_records(out: str | Path, keys: set[tuple[str, str]]) -> int:
         table = _read_shard(path, None, KEY_COLUMNS)
         kept = table.filter(pa.array([not h for h in hit], pa.bool_()))
         if kept.num_rows:
-            atomic_write(path, lambda fh, kept=kept: pq.write_table(kept, fh))
+            _write(path, lambda fh, kept=kept: pq.write_table(kept, fh))
         else:
             path.unlink()
         dropped += table.num_rows - kept.num_rows
@@ -405,7 +463,10 @@ def load_run_json(out: str | Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        if isinstance(path, ObjectPath):
+            data = json.loads(path.read_bytes(MAX_RUN_JSON_BYTES).decode("utf-8"))
+        else:
+            data = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise RunError(f"{path} is not valid JSON: line {exc.lineno}: {exc.msg}") from exc
     except (OSError, UnicodeDecodeError) as exc:
@@ -415,5 +476,6 @@ def load_run_json(out: str | Path) -> dict[str, Any] | None:
     return data
 
 
-def write_run_json(out: str | Path, summary: dict[str, Any]) -> Path:
-    return atomic_write_text(RunFolder(out).run_json, json.dumps(summary, indent=2, sort_keys=True, default=str))
+def write_run_json(out: str | Path, summary: dict[str, Any]) -> Location:
+    text = json.dumps(summary, indent=2, sort_keys=True, default=str)
+    return _write(RunFolder(out).run_json, lambda fh: fh.write(text.encode("utf-8")))

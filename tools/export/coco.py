@@ -312,18 +312,18 @@ def coco_dataset(
 
 
 def export_coco(
-    out_dir: Path,
+    out_dir: str | Path,
     out_path: Path,
     categories: CategoryMode | str = "task",
     progress: bool = False,
     image_root: Path | None = None,
     **options: Any,
 ) -> dict:
-    """Write the COCO json of the run in `out_dir` to `out_path`; returns the dataset dict.
+    """Write the COCO json of the run in `out_dir` (a path or a URI) to `out_path`; returns the dataset dict.
 
     `options`: absolute_paths, categories_file, splits, statuses (see `coco_dataset`).
     """
-    records = read_records(Path(out_dir), COLUMNS, skip_bad=True)
+    records = read_records(out_dir, COLUMNS, skip_bad=True)
     data = coco_dataset(records, categories, progress, image_root, **options)
     atomic_write_text(Path(out_path), json.dumps(data))
     return data
@@ -331,7 +331,8 @@ def export_coco(
 
 def coco(
     out: Annotated[
-        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                            show_default=False)
     ],
     output: Annotated[Path, typer.Option("-o", "--output", help="COCO json to write.", show_default=False)],
     categories: Annotated[

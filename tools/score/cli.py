@@ -24,7 +24,8 @@ score_app = typer.Typer(
     no_args_is_help=True,
 )
 
-OutArg = Annotated[Path | None, typer.Argument(help="run folder (OUT/records/*.parquet); not needed with --manifest")]
+OutArg = Annotated[str | None, typer.Argument(help="run folder (OUT/records/*.parquet), a path or an s3:// URI; "
+                                                   "not needed with --manifest")]
 FormatOpt = Annotated[str, typer.Option("--format", "-f", help="table | csv | json | markdown")]
 PredOpt = Annotated[
     Path | None, typer.Option("--predictions", help="score PNGs DIR/<image_id>/<task>.png instead of the masks")
@@ -52,7 +53,7 @@ def _fail(msg: str) -> None:
 
 
 def _inputs(
-    out: Path | None,
+    out: str | None,
     predictions: Path | None,
     manifest: Path | None,
     splits: list[str] | None,

@@ -67,8 +67,8 @@ class Inputs:
     counts: Counter = field(default_factory=Counter)
 
 
-def read_records(out_dir: Path) -> pa.Table:
-    """The records of a run (the columns scoring needs)."""
+def read_records(out_dir: str | Path) -> pa.Table:
+    """The records of a run (the columns scoring needs); `out_dir` a path or a URI (storage/run_folder.py)."""
     try:
         return run_folder.read_records(out_dir, list(RECORD_COLUMNS),
                                        required=("item_id", "task", "label_path", "mask", "status"), skip_bad=True)

@@ -27,7 +27,7 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,s3]'
 	# Label Studio's brush RLE codec (tools/export/label_studio_brush.py); --no-deps: the SDK's pins (opencv < 4.13,
 	# numpy < 2.3) would move the project's, and the codec needs numpy only.
 	$(PY) -m pip install -q --no-deps label-studio-sdk==2.1.2

@@ -18,7 +18,7 @@ import pyarrow.compute as pc
 from schemas.record import RECORD_SCHEMA, STAGES
 from schemas.status import FAILED, Status
 from storage.keys import KeySet, digests
-from storage.run_folder import iter_shards
+from storage.run_folder import Location, iter_shards
 
 _PACKAGES = ("oval-prompt", "ray", "pyarrow", "numpy", "torch", "transformers", "opencv-python-headless", "open3d")
 
@@ -49,7 +49,7 @@ def git_revision() -> str | None:
     return rev + ("+dirty" if dirty else "")
 
 
-def record_stats(out: Path) -> dict[str, Any]:
+def record_stats(out: Location) -> dict[str, Any]:
     """Counts and per-stage times over every record of the run, from a few columns of one shard at a time:
     running counts, and the items as 16-byte digests of their ids (storage/keys.py), so that the memory
     this takes does not grow with the records' contents."""
@@ -130,7 +130,7 @@ class RunClock:
 class RunReport:
     """What run.json says about this run beyond the records on disk; the run fills it in as it goes."""
 
-    out: Path
+    out: Location  # a local folder, or a prefix in object storage (storage/objects.py)
     manifest: Path | str  # a local path, or a URI (storage/fs.py)
     resumed: bool
     backends: dict[str, str]

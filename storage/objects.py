@@ -157,6 +157,8 @@ class ObjectPath:
         except FileNotFoundError:
             raise
         except OSError as exc:
+            if not self.exists():  # S3 answers a copy of a missing key with a plain 404
+                raise FileNotFoundError(f"{self.uri} not found") from None
             raise RunError(f"cannot copy {self.uri} to {target.uri}: {exc}") from exc
         self.unlink(missing_ok=True)
         return target

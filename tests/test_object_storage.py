@@ -1,12 +1,11 @@
-"""Inputs in object storage: a UMD-layout sample on a real S3-compatible HTTP server (moto's standalone
-server, on 127.0.0.1), labelled from `s3://bucket/...`, resumed, scored and exported; the credentials come
-from the AWS variables and are written nowhere."""
+"""Inputs and OUT in object storage: a UMD-layout sample on a real S3-compatible HTTP server (moto's
+standalone server, on 127.0.0.1), labelled from `s3://bucket/...` into a local OUT and into
+`s3://bucket/runs/...`, resumed, scored and exported; the run lock as a lock object; the credentials come
+from the AWS variables and are written nowhere (neither in a local file nor in an object)."""
 
 from __future__ import annotations
 
 import json
-import secrets
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -19,35 +18,27 @@ from schemas.rle import decode_mask
 from storage.datafiles import clear_cache, load_label
 from storage.errors import InputError
 from storage.fs import read_bytes, resolve
-from storage.run_folder import RunFolder, read_records
+from storage.object_lock import MAX_LOCK_BYTES
+from storage.objects import ObjectPath
+from storage.run_folder import RunFolder, drop_records, load_run_json, read_records
+from tests.helpers.s3_server import admin_fs, all_objects, moto_s3
 from tests.helpers.umd_data import gt_mask, make_umd, run_oval
 
-moto_server = pytest.importorskip("moto.server")
+pytest.importorskip("moto.server")
+pytest.importorskip("boto3")  # the S3 run lock's conditional put (the `s3` extra)
 
 ARGS = ["--detector", "gt", "--segmenter", "gt", "--grounding", "table:builtin", "--grasp", "none",
         "--workers", "1", "--batch-size", "2", "--no-progress"]
 BUCKET = "oval-data"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def s3_env():
     """The server, and the AWS variables that point at it (a random secret, to grep for)."""
-    port = _free_port()
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    env = {"AWS_ACCESS_KEY_ID": "oval-test-key", "AWS_SECRET_ACCESS_KEY": "s3cr3t-" + secrets.token_hex(16),
-           "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}", "AWS_REGION": "us-east-1"}
-    with pytest.MonkeyPatch.context() as mp:
+    with moto_s3() as env, pytest.MonkeyPatch.context() as mp:
         for k, v in env.items():
             mp.setenv(k, v)
         yield env
-    server.stop()
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +51,7 @@ def uploaded(s3_env, tmp_path_factory):
         for col in ("rgb_path", "depth_path", "label_path"):
             row[col] = "umd/" + str(Path(row[col]).relative_to(root))
     local = write_manifest(pa.Table.from_pylist(rows, schema=read_manifest(manifest).schema), folder / "rel.parquet")
-    s3 = pafs.S3FileSystem(endpoint_override=s3_env["AWS_ENDPOINT_URL_S3"].removeprefix("http://"), scheme="http",
-                           region="us-east-1", allow_bucket_creation=True)
+    s3 = admin_fs(s3_env)
     s3.create_dir(BUCKET)
     pafs.copy_files(str(root), f"{BUCKET}/data/umd", destination_filesystem=s3)
     pafs.copy_files(str(local), f"{BUCKET}/data/m.parquet", destination_filesystem=s3)
@@ -124,7 +114,84 @@ def test_label_resume_score_export_from_s3(uploaded, s3_env, tmp_path):
             assert secret not in path.read_bytes(), f"the secret was written to {path}"
 
 
-def test_out_in_object_storage_is_refused_with_one_line(uploaded, tmp_path):
-    res = run_oval(["label", uploaded[1], "-o", f"s3://{BUCKET}/out", *ARGS])
+def _bucket_bytes(s3_env) -> dict[str, bytes]:
+    """Every object in the bucket, read by the test's own filesystem."""
+    fs = admin_fs(s3_env)
+    out = {}
+    for info in all_objects(fs, BUCKET):
+        with fs.open_input_stream(info.path) as fh:
+            out[info.path] = fh.read()
+    return out
+
+
+def test_label_resume_score_export_with_out_in_s3(uploaded, s3_env, tmp_path):
+    """`oval label s3://.../m.parquet -o s3://.../out`, then --resume, score and export read it back."""
+    root, uri, rows = uploaded
+    out = f"s3://{BUCKET}/runs/one"
+    first = run_oval(["label", uri, "-o", out, *ARGS])
+    assert first.returncode == 0, first.stderr[-3000:]
+    records = read_records(out)
+    assert len(records) == sum(len(r["tasks"]) for r in rows)
+    for rec in records.to_pylist():
+        assert rec["status"] == "ok"
+        local = str(root / rec["label_path"].removeprefix(f"s3://{BUCKET}/data/umd/"))
+        np.testing.assert_array_equal(decode_mask(rec["mask"]), gt_mask(local, rec["task"]))
+    summary = load_run_json(out)
+    assert summary["out"] == out and summary["records"]["records"] == len(records)
+    names = sorted(k.removeprefix(f"{BUCKET}/runs/one/") for k in _bucket_bytes(s3_env) if "/runs/one/" in k)
+    assert names[-1] == "run.json" and all(n.startswith("records/shard-") for n in names[:-1]), names
+    # no lock, part or staged object is left once the run is over
+    assert not any(n.startswith((".lock", ".todo", ".staging")) for n in names)
+
+    refused = run_oval(["label", uri, "-o", out, *ARGS])  # never overwritten without --resume
+    assert refused.returncode == 2 and "not empty" in refused.stderr
+
+    lost = (records["item_id"][0].as_py(), records["task"][0].as_py())
+    assert drop_records(out, {lost}) == 1  # a lost record: --resume labels it again, and nothing else
+    again = run_oval(["label", uri, "-o", out, "--resume", *ARGS])
+    assert again.returncode == 0, again.stderr[-3000:]
+    resumed = read_records(out)
+    keys = sorted(zip(resumed["item_id"].to_pylist(), resumed["task"].to_pylist(), strict=True))
+    assert keys == sorted(zip(records["item_id"].to_pylist(), records["task"].to_pylist(), strict=True))
+    assert load_run_json(out)["this_run"]["records_written"] == 1 and not RunFolder(out).lock.exists()
+
+    score = run_oval(["score", "umd", out, "-f", "json", "-j", "1"])
+    assert score.returncode == 0, score.stderr[-3000:]
+    assert json.loads(score.stdout)["scores"]["average"] == pytest.approx(1.0, abs=1e-12)
+    coco = run_oval(["export", "coco", out, "-o", str(tmp_path / "c.json"), "--no-progress"])
+    assert coco.returncode == 0, coco.stderr[-3000:]
+    assert len(json.loads((tmp_path / "c.json").read_text())["annotations"]) == len(records)
+
+    secret = s3_env["AWS_SECRET_ACCESS_KEY"].encode()
+    for key, data in _bucket_bytes(s3_env).items():
+        assert secret not in data, f"the secret was written to s3://{key}"
+    for path in tmp_path.rglob("*"):
+        if path.is_file():
+            assert secret not in path.read_bytes(), f"the secret was written to {path}"
+
+
+def test_a_held_lock_object_refuses_a_second_run_with_one_line(uploaded, s3_env):
+    out = f"s3://{BUCKET}/runs/locked"
+    lock = ObjectPath(f"{out}/.lock")
+    lock.write_bytes(json.dumps({"run": "abc123", "host": "elsewhere", "pid": 7, "started": "then"}).encode())
+    res = run_oval(["label", uploaded[1], "-o", out, *ARGS])
+    assert res.returncode == 2, res.stderr[-3000:]
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: another `oval label` is writing to"), res.stderr
+    assert f"{out}/.lock" in lines[0] and "'abc123'" in lines[0] and f"aws s3 rm {out}/.lock" in lines[0]
+    assert not RunFolder(out).records.exists()  # nothing was written
+    assert json.loads(lock.read_bytes(4096))["run"] == "abc123"  # and the other run's lock is left alone
+
+
+def test_a_lock_object_over_the_bound_is_not_read(uploaded, s3_env):
+    out = f"s3://{BUCKET}/runs/biglock"
+    ObjectPath(f"{out}/.lock").write_bytes(b"x" * (MAX_LOCK_BYTES + 1))
+    res = run_oval(["label", uploaded[1], "-o", out, *ARGS])
     assert res.returncode == 2
-    assert res.stderr.strip().startswith("error:") and "object storage" in res.stderr
+    assert f"{out}/.lock is {MAX_LOCK_BYTES + 1} bytes, over the limit" in res.stderr
+
+
+def test_an_out_uri_other_than_s3_is_refused_with_one_line(uploaded, tmp_path):
+    res = run_oval(["label", uploaded[1], "-o", f"gs://{BUCKET}/out", *ARGS])
+    assert res.returncode == 2
+    assert res.stderr.strip().startswith("error:") and "s3://" in res.stderr and len(res.stderr.splitlines()) == 1

@@ -171,3 +171,17 @@ def test_a_lock_taken_over_by_hand_is_not_removed_by_the_old_run(out, capsys):
         lock.write_bytes(json.dumps({"run": "someone-else"}).encode())
     assert held_by(lock) == "someone-else"
     assert "no longer holds this run" in capsys.readouterr().err
+
+
+def test_out_in_s3_keeps_the_prompt_store_out_of_it():
+    from pipeline.config import RunConfig
+    from pipeline.run import object_out
+    from storage.errors import SpecError
+
+    config = RunConfig()
+    assert object_out(f"s3://{BUCKET}/run", config) == ObjectPath(f"s3://{BUCKET}/run")
+    config.grounding.options["store"] = "out"
+    with pytest.raises(SpecError, match='store = "out" keeps the prompt store in OUT'):
+        object_out(f"s3://{BUCKET}/run", config)
+    with pytest.raises(RunError, match="name a prefix inside the bucket"):
+        object_out(f"s3://{BUCKET}", RunConfig())

@@ -6,6 +6,11 @@ from the AWS variables and are written nowhere (neither in a local file nor in a
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +27,7 @@ from storage.object_lock import MAX_LOCK_BYTES
 from storage.objects import ObjectPath
 from storage.run_folder import RunFolder, drop_records, load_run_json, read_records
 from tests.helpers.s3_server import admin_fs, all_objects, moto_s3
-from tests.helpers.umd_data import gt_mask, make_umd, run_oval
+from tests.helpers.umd_data import OVAL, ROOT, gt_mask, make_umd, run_oval
 
 pytest.importorskip("moto.server")
 pytest.importorskip("boto3")  # the S3 run lock's conditional put (the `s3` extra)
@@ -168,6 +173,56 @@ def test_label_resume_score_export_with_out_in_s3(uploaded, s3_env, tmp_path):
     for path in tmp_path.rglob("*"):
         if path.is_file():
             assert secret not in path.read_bytes(), f"the secret was written to {path}"
+
+
+@pytest.fixture(scope="module")
+def uploaded_bigger(s3_env, tmp_path_factory):
+    """A UMD sample of 8 scenes under s3://BUCKET/big/, for a kill to land part way."""
+    folder = tmp_path_factory.mktemp("s3big")
+    root, manifest = make_umd(folder, scenes=8, seed=5)
+    rows = read_manifest(manifest).to_pylist()
+    for row in rows:
+        for col in ("rgb_path", "depth_path", "label_path"):
+            row[col] = "umd/" + str(Path(row[col]).relative_to(root))
+    local = write_manifest(pa.Table.from_pylist(rows, schema=read_manifest(manifest).schema), folder / "rel.parquet")
+    s3 = admin_fs(s3_env)
+    pafs.copy_files(str(root), f"{BUCKET}/big/umd", destination_filesystem=s3)
+    pafs.copy_files(str(local), f"{BUCKET}/big/m.parquet", destination_filesystem=s3)
+    return f"s3://{BUCKET}/big/m.parquet", rows
+
+
+def test_sigkill_leaves_a_lock_to_remove_by_hand_then_resume_gives_every_record_once(uploaded_bigger, s3_env,
+                                                                                       tmp_path):
+    uri, rows = uploaded_bigger
+    out = f"s3://{BUCKET}/runs/killed"
+    config = tmp_path / "run.toml"
+    config.write_text("[detector]\nbatch_size = 1\n[grounding]\nbatch_size = 1\n[segmenter]\nbatch_size = 1\n")
+    args = [*ARGS, "--batch-size", "1", "--config", str(config)]
+    proc = subprocess.Popen([*OVAL, "label", uri, "-o", out, *args], cwd=ROOT, env=dict(os.environ),
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline and proc.poll() is None and not RunFolder(out).shard_paths():
+            time.sleep(0.1)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    expected = {(r["item_id"], t) for r in rows for t in r["tasks"]}
+    partial = read_records(out)
+    assert 0 < len(partial) < len(expected), "the kill must land part way"
+
+    lock = RunFolder(out).lock
+    refused = run_oval(["label", uri, "-o", out, "--resume", *args])
+    assert refused.returncode == 2 and f"aws s3 rm {lock}" in refused.stderr, refused.stderr[-2000:]
+    lock.unlink()  # the way out the error names, once the run is known to be dead
+    done = run_oval(["label", uri, "-o", out, "--resume", *args])
+    assert done.returncode == 0, done.stderr[-3000:]
+    resumed = read_records(out)
+    keys = Counter(zip(resumed["item_id"].to_pylist(), resumed["task"].to_pylist(), strict=True))
+    assert set(keys) == expected and max(keys.values()) == 1, "every record, none twice"
+    assert set(resumed["status"].to_pylist()) == {"ok"}
+    left = [k for k in _bucket_bytes(s3_env) if k.startswith(f"{BUCKET}/runs/killed/.")]
+    assert not left, f"the lock, parts and staged shards are gone: {left}"
 
 
 def test_a_held_lock_object_refuses_a_second_run_with_one_line(uploaded, s3_env):

@@ -178,8 +178,12 @@ class LabelRun:
 
     @property
     def out_arg(self) -> Path | str:
-        """OUT as the stage builders take it: a path, or the URI."""
-        return str(self.out) if isinstance(self.out, ObjectPath) else self.out
+        return builder_out(self.out)
+
+
+def builder_out(out: Location) -> Path | str:
+    """OUT as the stage builders (pipeline/build.py) take it: a path, or the URI."""
+    return str(out) if isinstance(out, ObjectPath) else out
 
 
 def label(
@@ -199,7 +203,7 @@ def label(
     retry = check_retry(retry, resume)
     check_out_dir(out, resume)
     rows = count_manifest(manifest_path, config.run.limit)
-    resources = validate_backends(config, str(out) if isinstance(out, ObjectPath) else out)
+    resources = validate_backends(config, builder_out(out))
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
         if resume:

@@ -4,7 +4,8 @@
       records/shard-<32 hex>.parquet   the records (schemas.record.RECORD_SCHEMA), one file per written batch
       records/.shard-....tmp           a shard being written (never a record; removed by the next run)
       run.json                         the run summary (config, backends, versions, counts)
-      .lock                            held (flock) by the one `oval label` writing this folder
+      .lock                            held (flock) by the one `oval label` writing this folder; in
+                                       object storage a lock object (storage/object_lock.py)
       prompt-store/                    the per-run prompt store, when the run keeps one there
       quarantine/                      shards `--resume` found unreadable, moved aside (their items relabelled)
       .todo/part-<n>.parquet           the manifest rows this run labels, cut into blocks the workers read

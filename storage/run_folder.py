@@ -86,7 +86,7 @@ def _write(path: Location, write: Callable[[Any], None], parents: bool = True) -
     storage one upload of what `write` made in memory."""
     if isinstance(path, ObjectPath):
         return write_whole(path, write)
-    return atomic_write(path, write, parents=parents)
+    return atomic_write(path, write) if parents else atomic_write(path, write, parents=False)
 
 
 def remove_tree(path: Location) -> None:

@@ -21,7 +21,7 @@ from stages.ground.base import GROUNDERS, Grounder
 from stages.ground.cached import cached
 from storage.datafiles import set_max_image_pixels
 from storage.errors import SpecError
-from storage.run_folder import RunFolder
+from storage.run_folder import RunFolder, location
 
 
 def make_detector(spec: str, **options: Any) -> Detector:
@@ -44,7 +44,7 @@ def run_context(config: RunConfig, out: Path) -> RunContext:
         detector_options=dict(config.detector.options),
         prompt_store=RunFolder(out).prompt_store,
         shared_store=shared_store(out),
-        run_folder=Path(out),
+        run_folder=location(out),  # a Path, or an ObjectPath for OUT in object storage
         make_detector=make_detector,
     )
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from storage.errors import SpecError
+from storage.run_folder import Location
 
 DetectorFactory = Callable[..., Any]  # (spec, **options) -> a Detector (stages.detect.base.Detector)
 
@@ -23,7 +24,7 @@ class RunContext:
     detector_options: Mapping[str, Any] = field(default_factory=dict)  # the run's [detector] options
     prompt_store: Path | None = None  # the run's own prompt store (OUT/prompt-store): [grounding] store = "out"
     shared_store: Path | None = None  # the store used when [grounding] store is unset (None: prompt_store)
-    run_folder: Path | None = None  # OUT
+    run_folder: Location | None = None  # OUT: a Path, or an ObjectPath (storage/objects.py) in object storage
     make_detector: DetectorFactory | None = None  # builds a detector from a spec (the pipeline's registry)
 
     def build_detector(self, spec: str, **options: Any) -> Any:

@@ -8,7 +8,9 @@ import pyarrow as pa
 
 from pipeline.records import finalize
 from schemas.record import records_table
+from schemas.rle import forget_masks
 from stages.base import Stage
+from storage.datafiles import clear_cache
 from storage.errors import SpecError
 from storage.run_folder import write_staged_shard
 
@@ -37,6 +39,11 @@ class StageActor:
     def __call__(self, batch: pa.Table) -> pa.Table:
         if self.load_error is not None:
             raise self.load_error
+        # The decode cache holds this batch's files, and the mask hand-off (schemas/rle.py) its masks: made
+        # once for all the group's stages, never kept past the batch (an actor's memory does not grow with
+        # the corpus, and no batch reads another's).
+        clear_cache()
+        forget_masks()
         rows = batch.to_pylist()
         for stage in self.stages:
             rows = stage(rows)

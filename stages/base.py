@@ -130,7 +130,7 @@ class Stage:
         return batch
 
     def _process_isolated(self, rows: Batch) -> None:
-        before = copy.deepcopy(rows)  # what each row was before the batch attempt touched it
+        before = [plain_copy(r) for r in rows]  # what each row was before the batch attempt touched it
         try:
             self.process(rows)
             return
@@ -148,6 +148,26 @@ class Stage:
                 fail(row, exc)
 
 
+_ATOMS = (str, int, float, bool, type(None), bytes)
+
+
+def plain_copy(value: Any) -> Any:
+    """A deep copy of a record's values (dicts, lists and scalars, as Arrow gives them) without deepcopy's
+    bookkeeping, several times faster; anything else (an array a stage put in a row) goes to deepcopy.
+    Unlike deepcopy, two references to one list become two lists: a row's values are never meant to be
+    shared."""
+    kind = type(value)
+    if kind in _ATOMS:
+        return value
+    if kind is dict:
+        return {k: plain_copy(v) for k, v in value.items()}
+    if kind is list:
+        return [plain_copy(v) for v in value]
+    if kind is tuple:
+        return tuple(plain_copy(v) for v in value)
+    return copy.deepcopy(value)
+
+
 def _restore(row: Row, clean: Row) -> None:
     row.clear()
-    row.update(copy.deepcopy(clean))
+    row.update(plain_copy(clean))

@@ -12,8 +12,13 @@ Depth is a 16-bit single-channel PNG in millimetres or a 32-bit float single-cha
 anything else (an 8-bit PNG would be read as millimetres and give nonsense heights) is refused.
 
 Several stages read the same files of an item (the detector, the segmenter and the grasp planner);
-a small per-process cache of decoded files, keyed by path, size and mtime, keeps that to one decode.
-The cache is bounded in entries and in bytes. Callers get a copy, so they may change it.
+a per-process cache of decoded files, keyed by path, size and mtime, keeps that to one decode. The cache
+is bounded in entries and in bytes; a stage actor empties it at the start of every batch
+(pipeline/actors.py), so it holds one batch's files at most. Callers get a copy, so they may change it,
+unless they ask for the cached array itself (`copy=False`), which is read-only.
+
+Each file is read once for its decode: its header is checked (pixel limit, format) from the same bytes
+that are then decoded.
 
 Every file is opened through `storage.fs` (a local path or a URI such as `s3://bucket/key`), and decoded
 from memory: one way in for every input, wherever it lives.
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import io
 import os
+import stat
 import struct
 import warnings
 from collections import OrderedDict
@@ -31,6 +37,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from pyarrow.fs import FileType
 
 from schemas.vocab import UMD_AFFORDANCES
 from storage.errors import InputError
@@ -41,7 +48,7 @@ _UMD_IDS = np.array([0, *UMD_AFFORDANCES], dtype=np.int64)
 DEFAULT_MAX_IMAGE_PIXELS = 40_000_000
 _max_image_pixels = DEFAULT_MAX_IMAGE_PIXELS
 
-CACHE_ENTRIES = 24
+CACHE_ENTRIES = 256  # a batch's files (3 an item); CACHE_BYTES is the bound that matters
 CACHE_BYTES = 256 * 1024 * 1024
 _cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
 _cache_bytes = 0
@@ -63,29 +70,46 @@ def max_image_pixels() -> int:
     return _max_image_pixels
 
 
-def _stamp(p: Path | str) -> tuple[int | None, int | None]:
-    """(size, mtime in ns) of a file, which with its path keys the decode cache."""
-    if is_uri(p):
-        info = file_info(p)
-        return info.size, info.mtime_ns
-    st = os.stat(p)
-    return st.st_size, st.st_mtime_ns
+def _located(path: str | None, what: str) -> tuple[Path | str, tuple[int | None, int | None]]:
+    """The file, and its (size, mtime in ns), which with its path key the decode cache: one stat (or one
+    object-store request) for both; a missing file is an InputError naming it."""
+    if not path:
+        raise InputError(f"no {what} path")
+    if is_uri(path):
+        info = file_info(path)
+        if info.type != FileType.File:
+            raise InputError(f"{what} file not found: {path}")
+        return path, (info.size, info.mtime_ns)
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except (FileNotFoundError, NotADirectoryError, ValueError):
+        raise InputError(f"{what} file not found: {path}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{what} file not found: {path}")
+    return p, (st.st_size, st.st_mtime_ns)
 
 
-def _cached(kind: str, p: Path | str, decode: Callable[[Path | str], np.ndarray]) -> np.ndarray:
+def _cached(kind: str, path: str | None, what: str, decode: Callable[[Path | str], np.ndarray],
+            copy: bool = True) -> np.ndarray:
+    """The decoded file, from the cache when its path, size and mtime are those of an entry. With `copy`
+    False, the cached array itself (read-only), or the decoded one when it is too large to keep."""
     global _cache_bytes
-    key = (kind, str(p), *_stamp(p))
+    p, stamp = _located(path, what)
+    key = (kind, str(p), *stamp)
     hit = _cache.get(key)
     if hit is None:
         hit = decode(p)
-        if hit.nbytes <= CACHE_BYTES:
-            _cache[key] = hit
-            _cache_bytes += hit.nbytes
-            while len(_cache) > CACHE_ENTRIES or _cache_bytes > CACHE_BYTES:
-                _cache_bytes -= _cache.popitem(last=False)[1].nbytes
+        if hit.nbytes > CACHE_BYTES:
+            return hit  # not kept: the caller's own
+        hit.flags.writeable = False  # shared by every caller that asks for it uncopied
+        _cache[key] = hit
+        _cache_bytes += hit.nbytes
+        while len(_cache) > CACHE_ENTRIES or _cache_bytes > CACHE_BYTES:
+            _cache_bytes -= _cache.popitem(last=False)[1].nbytes
     else:
         _cache.move_to_end(key)
-    return hit.copy()
+    return hit.copy() if copy else hit
 
 
 def cache_stats() -> tuple[int, int]:
@@ -99,16 +123,17 @@ def clear_cache() -> None:
     _cache_bytes = 0
 
 
-def image_header(p: Path | str, what: str, limit: int | None = None) -> tuple[int, int, str]:
+def image_header(p: Path | str, what: str, limit: int | None = None, data: bytes | None = None) -> tuple[int, int, str]:
     """(width, height, PIL mode) from the file's header, without decoding it; an image over the pixel
-    limit is an InputError naming the file and its size."""
+    limit is an InputError naming the file and its size. With `data` (the file's bytes, read for a
+    decode), the header is read from them, so that what is checked is what is decoded."""
     from PIL import Image, UnidentifiedImageError
 
     limit = _max_image_pixels if limit is None else limit
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with open_input(p) as fh, Image.open(fh) as img:
+            with (open_input(p) if data is None else io.BytesIO(data)) as fh, Image.open(fh) as img:
                 (w, h), mode = img.size, img.mode
     except Image.DecompressionBombError as exc:  # Pillow's own bound (over ~179 MP) is also ours
         raise InputError(f"{what} file {p} is too large to decode (limit {limit} pixels): {exc}") from None
@@ -131,19 +156,20 @@ def _exists(path: str | None, what: str) -> Path | str:
     return p
 
 
-def _decode_bytes(p: Path | str, flags: int) -> np.ndarray | None:
-    data = np.frombuffer(read_bytes(p), dtype=np.uint8)
-    return cv2.imdecode(data, flags) if data.size else None
+def _decode_bytes(data: bytes, flags: int) -> np.ndarray | None:
+    buf = np.frombuffer(data, dtype=np.uint8)
+    return cv2.imdecode(buf, flags) if buf.size else None
 
 
-def load_rgb(path: str | None) -> np.ndarray:
-    """HxWx3 uint8 RGB."""
-    return _cached("rgb", _exists(path, "rgb"), _decode_rgb)
+def load_rgb(path: str | None, *, copy: bool = True) -> np.ndarray:
+    """HxWx3 uint8 RGB (with `copy` False, the cache's read-only array)."""
+    return _cached("rgb", path, "rgb", _decode_rgb, copy)
 
 
 def _decode_rgb(p: Path | str) -> np.ndarray:
-    image_header(p, "rgb")
-    img = _decode_bytes(p, cv2.IMREAD_COLOR)
+    data = read_bytes(p)
+    image_header(p, "rgb", data=data)
+    img = _decode_bytes(data, cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
         raise InputError(f"rgb file is not a readable image: {p}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -152,7 +178,7 @@ def _decode_rgb(p: Path | str) -> np.ndarray:
 def load_depth(path: str | None, shape: tuple[int, int] | None = None) -> np.ndarray:
     """HxW float32 metres from a uint16 millimetre PNG or a float32 metre TIFF; 0 (no reading) stays 0, as
     do NaN and infinite readings."""
-    raw = _cached("depth", _exists(path, "depth"), _decode_depth)
+    raw = _cached("depth", path, "depth", _decode_depth, copy=False)  # converted below: a new array
     if shape is not None and raw.shape != tuple(shape):
         raise InputError(f"depth {path} is {raw.shape[1]}x{raw.shape[0]}, the rgb is {shape[1]}x{shape[0]}")
     if raw.dtype == np.uint16:
@@ -177,8 +203,9 @@ def _check_depth_mode(p: Path | str, mode: str) -> None:
 
 
 def _decode_depth(p: Path | str) -> np.ndarray:
-    _check_depth_mode(p, image_header(p, "depth")[2])
-    raw = _decode_bytes(p, cv2.IMREAD_ANYDEPTH)
+    data = read_bytes(p)
+    _check_depth_mode(p, image_header(p, "depth", data=data)[2])
+    raw = _decode_bytes(data, cv2.IMREAD_ANYDEPTH)
     if raw is None or raw.ndim != 2:
         raise InputError(f"depth file is not a single-channel image: {p}")
     if raw.dtype not in (np.uint16, np.float32):
@@ -186,9 +213,10 @@ def _decode_depth(p: Path | str) -> np.ndarray:
     return raw
 
 
-def load_label(path: str | None, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Ground truth as an HxW array: UMD label.mat `gt_label` (uint8 ids) or a GT png (uint8 0-255)."""
-    label = _cached("label", _exists(path, "label"), _decode_label)
+def load_label(path: str | None, shape: tuple[int, int] | None = None, *, copy: bool = True) -> np.ndarray:
+    """Ground truth as an HxW array: UMD label.mat `gt_label` (uint8 ids) or a GT png (uint8 0-255). With
+    `copy` False, the cache's read-only array."""
+    label = _cached("label", path, "label", _decode_label, copy)
     if shape is not None and label.shape != tuple(shape):
         h, w = label.shape
         raise InputError(f"label {path} is {w}x{h}, the rgb is {shape[1]}x{shape[0]}")
@@ -223,8 +251,9 @@ def _decode_label(p: Path | str) -> np.ndarray:
             raise InputError(f"label file {p}: unknown label id(s) {bad.tolist()[:8]} (UMD ids are 0-7)")
         label = label.astype(np.uint8)
     else:
-        image_header(p, "label")
-        label = _decode_bytes(p, cv2.IMREAD_GRAYSCALE)
+        data = read_bytes(p)
+        image_header(p, "label", data=data)
+        label = _decode_bytes(data, cv2.IMREAD_GRAYSCALE)
         if label is None:
             raise InputError(f"label file is not a readable image: {p}")
     return label

@@ -26,7 +26,7 @@ class GroundTruthDetector:
         out = []
         for req in requests:
             h, w = req.image.shape[:2]
-            label = load_label(req.row.get("label_path"), (h, w))
+            label = load_label(req.row.get("label_path"), (h, w), copy=False)
             ys, xs = np.nonzero(label > 0)
             if len(xs) == 0 or not req.names:
                 out.append(Detections())

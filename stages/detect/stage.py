@@ -24,7 +24,7 @@ def check_inputs(item: Row, shape: tuple[int, int]) -> None:
     if item.get("depth_path"):
         check_depth(item["depth_path"], shape)
     if item.get("label_path"):
-        load_label(item["label_path"], shape)
+        load_label(item["label_path"], shape, copy=False)  # decoded (and cached) for the detector
 
 
 class DetectStage(Stage):
@@ -81,7 +81,7 @@ class DetectStage(Stage):
             try:
                 # Every file's header first (size, pixel limit, format): nothing is decoded for a bad item.
                 check_inputs(first, check_image(first["rgb_path"], "rgb", self.max_image_pixels))
-                image = load_rgb(first["rgb_path"])
+                image = load_rgb(first["rgb_path"], copy=False)  # read-only: shared with the later stages
                 names = list(first.get("objects") or self.vocabulary)
                 if not names:
                     raise InputError(

@@ -17,7 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from stages.segment.base import box_mask, mask_iou
+from stages.segment.base import mask_iou
 
 FLAGS = ("no_mask", "whole_object", "tiny_part", "fragmented", "off_object", "low_detection", "low_mask_score",
          "reprompted", "no_grasp", "cross_disagree")
@@ -70,7 +70,7 @@ class Signals:
 
 def components(mask: np.ndarray) -> tuple[int, float]:
     """(number of 8-connected components, the largest one's share of the mask's pixels)."""
-    total = int(mask.sum())
+    total = int(np.count_nonzero(mask))
     if total == 0:
         return 0, 0.0
     n, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
@@ -78,17 +78,42 @@ def components(mask: np.ndarray) -> tuple[int, float]:
     return int(n - 1), float(areas.max()) / total
 
 
+def _window(masks: list[np.ndarray]) -> tuple[slice, slice]:
+    """The smallest rows x columns window that holds every set pixel of the masks (empty when none is set):
+    every count, IoU and component of the masks is the same inside it as in the whole image."""
+    union = masks[0]
+    for m in masks[1:]:
+        union = union | m
+    rows, cols = np.flatnonzero(union.any(axis=1)), np.flatnonzero(union.any(axis=0))
+    if not len(rows):
+        return slice(0, 0), slice(0, 0)
+    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+
+
+def box_area(shape: tuple[int, int], box: tuple[float, float, float, float]) -> int:
+    """The pixels of `box_mask(shape, box)`, without drawing it."""
+    h, w = shape
+    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    return max(0, x1 - x0) * max(0, y1 - y0)
+
+
 def read_signals(
     mask: np.ndarray, object_mask: np.ndarray | None, object_box: tuple[float, float, float, float] | None,
     *, detection_score: float | None = None, mask_score: float | None = None, part_round: int = 0,
     grasp_scores: list[float] | None = None, cross_mask: np.ndarray | None = None,
 ) -> Signals:
-    part_px = int(mask.sum())
+    box_px = box_area(mask.shape, object_box) if object_box is not None else 0
+    # Masks are small parts of the image: everything below is measured on the window that holds them.
+    win = _window([m for m in (mask, object_mask, cross_mask) if m is not None])
+    mask = mask[win]
+    object_mask = object_mask[win] if object_mask is not None else None
+    cross_mask = cross_mask[win] if cross_mask is not None else None
+    part_px = int(np.count_nonzero(mask))
     n, largest = components(mask)
-    box_px = int(box_mask(mask.shape, object_box).sum()) if object_box is not None else 0
     inside = None
     if object_mask is not None:
-        inside = float(np.logical_and(mask, object_mask).sum()) / part_px if part_px else 0.0
+        inside = float(np.count_nonzero(np.logical_and(mask, object_mask))) / part_px if part_px else 0.0
     scores = list(grasp_scores or [])
     return Signals(
         detection_score=detection_score, mask_score=mask_score, part_px=part_px,

@@ -63,7 +63,7 @@ class QualityStage(Stage):
                 continue
             path = row["rgb_path"]
             if path not in images:
-                images[path] = load_rgb(path)
+                images[path] = load_rgb(path, copy=False)
             idx.append(i)
             requests.append(PartRequest(images[path], row["object_label"] or "", row["part"],
                                         tuple(row["object_box"]), row["task"], row))
@@ -74,13 +74,21 @@ class QualityStage(Stage):
         return out
 
     def process(self, rows: Batch) -> None:
-        masks = [decode_mask(r["mask"]) if r.get("mask") else None for r in rows]
+        # The masks the segment stage of this actor just encoded are handed over, not decoded (schemas/rle.py).
+        masks = [decode_mask(r["mask"], shared=True) if r.get("mask") else None for r in rows]
         crosses = self._cross_masks(rows, masks)
+        objects: dict[tuple, np.ndarray] = {}  # an item's records share their object's mask: decoded once
         for row, mask, cross in zip(rows, masks, crosses, strict=True):
             if mask is None:
                 row["quality"] = quality(None, self.thresholds)
                 continue
-            obj = decode_mask(row["object_mask"]) if row.get("object_mask") else None
+            obj = None
+            if row.get("object_mask"):
+                rle = row["object_mask"]
+                key = (tuple(rle["size"]), rle["counts"])
+                if key not in objects:
+                    objects[key] = decode_mask(rle, shared=True)
+                obj = objects[key]
             signals = read_signals(
                 mask, obj, tuple(row["object_box"]) if row.get("object_box") is not None else None,
                 detection_score=row.get("object_score"), mask_score=row.get("mask_score"),

@@ -52,8 +52,8 @@ def box_mask(shape: tuple[int, int], box: tuple[float, float, float, float]) -> 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two bool masks (0 when both are empty)."""
-    union = int(np.logical_or(a, b).sum())
-    return int(np.logical_and(a, b).sum()) / union if union else 0.0
+    union = np.count_nonzero(np.logical_or(a, b))
+    return np.count_nonzero(np.logical_and(a, b)) / union if union else 0.0
 
 
 def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:

@@ -30,7 +30,7 @@ class GroundTruthSegmenter:
         out: list[PartMask | None] = []
         for req in requests:
             path = req.row.get("label_path")
-            label = load_label(path, req.image.shape[:2])
+            label = load_label(path, req.image.shape[:2], copy=False)  # only read
             if req.whole_object:
                 mask = clip_to_box(label > 0, req.object_box)
                 out.append(PartMask(mask if mask.any() else box_mask(label.shape, req.object_box), 1.0))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -112,7 +113,7 @@ class SegmentStage(Stage):
 
     def _image(self, images: dict[str, np.ndarray], path: str) -> np.ndarray:
         if path not in images:
-            images[path] = load_rgb(path)
+            images[path] = load_rgb(path, copy=False)  # read-only: the decode cache's, as the detector had it
         return images[path]
 
     def _object_masks(self, searches: list[_PartSearch], images: dict[str, np.ndarray]) -> None:
@@ -133,7 +134,7 @@ class SegmentStage(Stage):
             mask = None if res is None else clip_to_box(res.mask, req.object_box)
             if mask is None or not mask.any():
                 continue
-            rle = encode_mask(mask)
+            rle = encode_mask(mask, keep=True)  # the quality stage reads it back (schemas/rle.py)
             for s in group:
                 s.object_mask, s.row["object_mask"] = mask, rle
 
@@ -149,7 +150,7 @@ class SegmentStage(Stage):
         searches = []
         questions = [()] * len(rows)
         if self.mode != "vlm_only":  # (task, object), with the object's crop for a vision grounder
-            questions = part_questions(self.grounder, rows, images, load_rgb)
+            questions = part_questions(self.grounder, rows, images, partial(load_rgb, copy=False))
             self.grounder.prefetch([("choose_part", q) for q in questions])
         for row, question in zip(rows, questions, strict=True):
             search = _PartSearch(row)
@@ -182,7 +183,7 @@ class SegmentStage(Stage):
                 elif mask is not None and mask.any():
                     row = s.row
                     row["part"], row["part_reason"], row["part_round"] = req.part_name, s.reason, s.round
-                    row["mask"], row["mask_score"] = encode_mask(mask), float(res.score)
+                    row["mask"], row["mask_score"] = encode_mask(mask, keep=True), float(res.score)
                     s.done = True
                 elif not s.queue:
                     self._next_round(s)
@@ -192,7 +193,7 @@ class SegmentStage(Stage):
                 # Every name gave the whole object: keep the first (quality flags it whole_object).
                 name, reason, rnd, mask, score = s.whole
                 row["part"], row["part_reason"], row["part_round"] = name, reason, rnd
-                row["mask"], row["mask_score"] = encode_mask(mask), score
+                row["mask"], row["mask_score"] = encode_mask(mask, keep=True), score
             if row["status"] == Status.PENDING.value and row["mask"] is None:
                 row["status"] = Status.NO_PART.value
                 row["error"] = f"no mask for any part name tried: {row['parts_tried']}"

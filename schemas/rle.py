@@ -69,5 +69,12 @@ def decode_mask(rle: dict[str, Any], *, shared: bool = False) -> np.ndarray:
     return mask_utils.decode(to_coco(rle)).view(bool)  # pycocotools writes 0/1 bytes: a valid bool array
 
 
+def mask_bounds(rle: dict[str, Any]) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1), the smallest box that holds the mask's set pixels, read from the RLE without
+    decoding it; None for an empty mask."""
+    x, y, w, h = (int(v) for v in mask_utils.toBbox(to_coco(rle)))
+    return (x, y, x + w, y + h) if w and h else None
+
+
 def mask_area(rle: dict[str, Any]) -> int:
     return int(mask_utils.area(to_coco(rle)))

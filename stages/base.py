@@ -106,10 +106,14 @@ class Stage:
         info = self.info()
         if not info:
             return
+        merged_of: dict[str | None, str] = {}  # the rows of a batch mostly carry one backend_info: merged once
         for r in batch:
-            merged = json.loads(r["backend_info"]) if r.get("backend_info") else {}
-            merged.update(info)
-            r["backend_info"] = json.dumps(merged, sort_keys=True, default=str)
+            before = r.get("backend_info") or None
+            if before not in merged_of:
+                merged = json.loads(before) if before else {}
+                merged.update(info)
+                merged_of[before] = json.dumps(merged, sort_keys=True, default=str)
+            r["backend_info"] = merged_of[before]
 
     def __call__(self, batch: Batch) -> Batch:
         self._record_info(batch)
@@ -159,10 +163,10 @@ def plain_copy(value: Any) -> Any:
     kind = type(value)
     if kind in _ATOMS:
         return value
-    if kind is dict:
-        return {k: plain_copy(v) for k, v in value.items()}
+    if kind is dict:  # most values of a record are scalars: those are not passed down a call
+        return {k: v if type(v) in _ATOMS else plain_copy(v) for k, v in value.items()}
     if kind is list:
-        return [plain_copy(v) for v in value]
+        return [v if type(v) in _ATOMS else plain_copy(v) for v in value]
     if kind is tuple:
         return tuple(plain_copy(v) for v in value)
     return copy.deepcopy(value)

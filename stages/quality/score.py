@@ -17,6 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from schemas.rle import mask_bounds
 from stages.segment.base import mask_iou
 
 FLAGS = ("no_mask", "whole_object", "tiny_part", "fragmented", "off_object", "low_detection", "low_mask_score",
@@ -90,6 +91,17 @@ def _window(masks: list[np.ndarray]) -> tuple[slice, slice]:
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
 
 
+def rle_window(rles: list[dict[str, Any]]) -> tuple[slice, slice]:
+    """`_window` of the masks of these RLEs, read from the RLEs' bounds (schemas/rle.py) without a pass over
+    the pixels."""
+    bounds = [b for b in (mask_bounds(r) for r in rles) if b is not None]
+    if not bounds:
+        return slice(0, 0), slice(0, 0)
+    x0, y0 = min(b[0] for b in bounds), min(b[1] for b in bounds)
+    x1, y1 = max(b[2] for b in bounds), max(b[3] for b in bounds)
+    return slice(y0, y1), slice(x0, x1)
+
+
 def box_area(shape: tuple[int, int], box: tuple[float, float, float, float]) -> int:
     """The pixels of `box_mask(shape, box)`, without drawing it."""
     h, w = shape
@@ -102,10 +114,13 @@ def read_signals(
     mask: np.ndarray, object_mask: np.ndarray | None, object_box: tuple[float, float, float, float] | None,
     *, detection_score: float | None = None, mask_score: float | None = None, part_round: int = 0,
     grasp_scores: list[float] | None = None, cross_mask: np.ndarray | None = None,
+    window: tuple[slice, slice] | None = None,
 ) -> Signals:
+    """The signals of a part mask. `window` (rows, columns), when the caller knows it, must hold every set
+    pixel of the masks given (see `rle_window`); else it is found here."""
     box_px = box_area(mask.shape, object_box) if object_box is not None else 0
     # Masks are small parts of the image: everything below is measured on the window that holds them.
-    win = _window([m for m in (mask, object_mask, cross_mask) if m is not None])
+    win = window or _window([m for m in (mask, object_mask, cross_mask) if m is not None])
     mask = mask[win]
     object_mask = object_mask[win] if object_mask is not None else None
     cross_mask = cross_mask[win] if cross_mask is not None else None

@@ -14,7 +14,7 @@ import numpy as np
 from schemas.rle import decode_mask
 from schemas.status import Status
 from stages.base import Batch, Resources, Stage
-from stages.quality.score import QualityThresholds, quality, read_signals
+from stages.quality.score import QualityThresholds, quality, read_signals, rle_window
 from stages.segment.base import PartRequest, Segmenter, clip_to_box
 from storage.datafiles import load_rgb
 
@@ -83,16 +83,19 @@ class QualityStage(Stage):
                 row["quality"] = quality(None, self.thresholds)
                 continue
             obj = None
+            rles = [row["mask"]]
             if row.get("object_mask"):
                 rle = row["object_mask"]
                 key = (tuple(rle["size"]), rle["counts"])
                 if key not in objects:
                     objects[key] = decode_mask(rle, shared=True)
                 obj = objects[key]
+                rles.append(rle)
             signals = read_signals(
                 mask, obj, tuple(row["object_box"]) if row.get("object_box") is not None else None,
                 detection_score=row.get("object_score"), mask_score=row.get("mask_score"),
                 part_round=row.get("part_round") or 0,
                 grasp_scores=[float(g["score"]) for g in row.get("grasps") or []], cross_mask=cross,
+                window=rle_window(rles) if cross is None else None,
             )
             row["quality"] = quality(signals, self.thresholds, grasp_failed=row["status"] == Status.NO_GRASP.value)

@@ -66,6 +66,18 @@ def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.
     return out
 
 
+def within_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
+    """`clip_to_box(mask, box)`, except that a bool mask with no pixel outside the box (a segmenter that
+    clips its own masks) is returned as it is, not copied."""
+    if mask.dtype == np.bool_ and mask.ndim == 2:
+        h, w = mask.shape
+        x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+        x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+        if np.count_nonzero(mask) == np.count_nonzero(mask[y0:y1, x0:x1]):
+            return mask
+    return clip_to_box(mask, box)
+
+
 class Segmenter(Protocol):
     spec: str
     resources: Resources

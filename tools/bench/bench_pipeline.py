@@ -9,7 +9,9 @@ and the corpus size is what varies.
 After each size, the same items' bare work runs with no Ray and no pipeline, in `--workers` plain
 processes on the same cores: decode the rgb and label, check the depth header (decode the depth too
 when grasps are on), the gt box and masks, their RLE, and the grasp planner when it is on. `oval label`'s
-items/s is reported as a share of that (the physical limit of this machine for this work).
+items/s is reported as a share of that (the physical limit of this machine for this work), and as a
+share of the same work plus what else a record holds that costs compute (the object mask and its RLE,
+the quality signals and score: stages/segment, stages/quality), which `oval label` also does.
 
     .venv/bin/python tools/bench/bench_pipeline.py --sizes 2000 20000 --workers 2
 """
@@ -105,14 +107,19 @@ def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
     }
 
 
-def _bare_items(rows: list[dict], grasp: str) -> int:
-    """The per-item work of the gt pipeline, in plain Python (one process's share of the items)."""
+def _bare_items(rows: list[dict], grasp: str, records: bool = False) -> int:
+    """The per-item work of the gt pipeline, in plain Python (one process's share of the items). With
+    `records`, also what else a record holds that costs compute: the object mask and its RLE, and the
+    quality signals and score of each part mask."""
     import numpy as np
 
     from schemas.rle import encode_mask
     from schemas.vocab import UMD_AFFORDANCE_IDS
+    from stages.quality.score import QualityThresholds, quality, read_signals, rle_window
     from stages.segment.base import clip_to_box
     from storage.datafiles import check_depth, clear_cache, load_depth, load_label, load_rgb
+
+    thresholds = QualityThresholds()
 
     planner = None
     if grasp != "none":
@@ -128,15 +135,22 @@ def _bare_items(rows: list[dict], grasp: str) -> int:
         depth = load_depth(row["depth_path"], shape) if planner else check_depth(row["depth_path"], shape)
         ys, xs = np.nonzero(label > 0)
         box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        if records:
+            obj = clip_to_box(label > 0, box)
+            obj_rle = encode_mask(obj)
         for task in row["tasks"]:
             mask = clip_to_box(label == UMD_AFFORDANCE_IDS[task], box)
-            encode_mask(mask)
+            rle = encode_mask(mask)
+            if records:
+                signals = read_signals(mask, obj, box, detection_score=1.0, mask_score=1.0,
+                                       window=rle_window([rle, obj_rle]))
+                quality(signals, thresholds)
             if planner is not None:
                 planner.plan(GraspRequest(depth, mask, tuple(row["intrinsics"]), row))
     return len(rows)
 
 
-def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str) -> float:
+def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str, records: bool = False) -> float:
     """Items/s of the bare per-item work over the manifest's first `n` items in `workers` processes."""
     import multiprocessing as mp
 
@@ -147,7 +161,7 @@ def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str) -> float:
     with mp.get_context("fork").Pool(workers) as pool:
         pool.map(abs, range(workers))  # the processes are up before the clock starts
         start = time.perf_counter()
-        done = sum(pool.starmap(_bare_items, [(c, grasp) for c in chunks]))
+        done = sum(pool.starmap(_bare_items, [(c, grasp, records) for c in chunks]))
         wall = time.perf_counter() - start
     return done / wall
 
@@ -170,6 +184,10 @@ def main() -> None:
             bare = bare_items_per_s(manifest, min(n, args.bare_items), args.workers, args.grasp)
             results[n]["bare_items_per_s"] = round(bare, 1)
             results[n]["share_of_bare"] = round(results[n]["items_per_s"] / bare, 3)
+            full = bare_items_per_s(manifest, min(n, args.bare_items), args.workers, args.grasp, records=True)
+            results[n]["bare_records_items_per_s"] = round(full, 1)
+            results[n]["share_of_bare_records"] = round(results[n]["items_per_s"] / full, 3)
+            results[n]["load_avg_1min"] = round(psutil.getloadavg()[0], 1)
             print(json.dumps({"size": n, **results[n]}), flush=True)
     small, large = results[min(results)], results[max(results)]
 
@@ -179,6 +197,9 @@ def main() -> None:
     print(f"\nitems/s: {row('items_per_s', '.1f')}")
     print(f"bare per-item work, items/s (no Ray, {args.workers} processes): {row('bare_items_per_s', '.1f')}")
     print(f"oval label as a share of bare: {row('share_of_bare', '.2f')}")
+    print(f"bare with the records' object mask and quality score, items/s: {row('bare_records_items_per_s', '.1f')}")
+    print(f"oval label as a share of that: {row('share_of_bare_records', '.2f')}")
+    print(f"1-minute load average after each size: {row('load_avg_1min', '.1f')}")
     print(f"Ray start-up (s): {row('ray_startup_s', '.1f')}")
     for key, what in (("peak_tree_mib", "process tree"), ("peak_driver_mib", "driver")):
         print(f"peak memory, {what} (MiB): {row(key, '.0f')}  (largest / smallest = {large[key] / small[key]:.2f})")

@@ -13,7 +13,9 @@ from storage.errors import SpecError
 
 
 class GroundTruthDetector:
-    resources = Resources(num_cpus=0.25, batch_size=32)
+    # 64 items a batch: the per-batch costs (a shard written and committed, Ray's hand-offs) are halved against
+    # 32, and a batch's files still fit the decode cache (storage/datafiles.py) up to ~720p images.
+    resources = Resources(num_cpus=0.25, batch_size=64)
     threshold = 0.0
 
     def __init__(self, spec: str = "gt"):

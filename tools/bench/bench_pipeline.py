@@ -6,10 +6,11 @@ resident memory of the whole process tree (driver + Ray workers) and of the driv
 manifest reuses a small set of synthesized frames under distinct item ids, so the per-item work is real
 and the corpus size is what varies.
 
-After each size, the same items' bare work runs with no Ray and no pipeline, in `--workers` plain
+Around each size, the same items' bare work runs with no Ray and no pipeline, in `--workers` plain
 processes on the same cores: decode the rgb and label, check the depth header (decode the depth too
 when grasps are on), the gt box and masks, their RLE, and the grasp planner when it is on. `oval label`'s
-items/s is reported as a share of that (the physical limit of this machine for this work), and as a
+items/s is reported as a share of that (the physical limit of this machine for this work: the faster of a
+measure just before and one just after `oval label`), and as a
 share of the same work plus what else a record holds that costs compute (the object mask and its RLE,
 the quality signals and score: stages/segment, stages/quality), which `oval label` also does.
 
@@ -180,14 +181,22 @@ def main() -> None:
         results = {}
         for n in args.sizes:
             manifest = replicated_manifest(tmp / "umd", n, tmp / f"m{n}.parquet")
+            m = min(n, args.bare_items)
+            # The bare work is measured just before and just after `oval label`, and the faster of the two is
+            # the limit: on a shared machine a single short measure swings by 15 % or more.
+            bare = [bare_items_per_s(manifest, m, args.workers, args.grasp)]
+            full = [bare_items_per_s(manifest, m, args.workers, args.grasp, records=True)]
+            load_before = psutil.getloadavg()[0]
             results[n] = run_once(manifest, tmp / f"out{n}", args.workers, args.grasp)
-            bare = bare_items_per_s(manifest, min(n, args.bare_items), args.workers, args.grasp)
-            results[n]["bare_items_per_s"] = round(bare, 1)
-            results[n]["share_of_bare"] = round(results[n]["items_per_s"] / bare, 3)
-            full = bare_items_per_s(manifest, min(n, args.bare_items), args.workers, args.grasp, records=True)
-            results[n]["bare_records_items_per_s"] = round(full, 1)
-            results[n]["share_of_bare_records"] = round(results[n]["items_per_s"] / full, 3)
-            results[n]["load_avg_1min"] = round(psutil.getloadavg()[0], 1)
+            load_after = psutil.getloadavg()[0]
+            bare.append(bare_items_per_s(manifest, m, args.workers, args.grasp))
+            full.append(bare_items_per_s(manifest, m, args.workers, args.grasp, records=True))
+            results[n]["bare_items_per_s"] = round(max(bare), 1)
+            results[n]["share_of_bare"] = round(results[n]["items_per_s"] / max(bare), 3)
+            results[n]["bare_records_items_per_s"] = round(max(full), 1)
+            results[n]["share_of_bare_records"] = round(results[n]["items_per_s"] / max(full), 3)
+            results[n]["bare_measures"] = [round(b, 1) for b in (*bare, *full)]
+            results[n]["load_avg_1min"] = [round(load_before, 1), round(load_after, 1)]
             print(json.dumps({"size": n, **results[n]}), flush=True)
     small, large = results[min(results)], results[max(results)]
 
@@ -199,7 +208,8 @@ def main() -> None:
     print(f"oval label as a share of bare: {row('share_of_bare', '.2f')}")
     print(f"bare with the records' object mask and quality score, items/s: {row('bare_records_items_per_s', '.1f')}")
     print(f"oval label as a share of that: {row('share_of_bare_records', '.2f')}")
-    print(f"1-minute load average after each size: {row('load_avg_1min', '.1f')}")
+    print("1-minute load average before / after each size's oval label: "
+          + " / ".join(f"{n}: {r['load_avg_1min']}" for n, r in results.items()))
     print(f"Ray start-up (s): {row('ray_startup_s', '.1f')}")
     for key, what in (("peak_tree_mib", "process tree"), ("peak_driver_mib", "driver")):
         print(f"peak memory, {what} (MiB): {row(key, '.0f')}  (largest / smallest = {large[key] / small[key]:.2f})")

@@ -106,10 +106,14 @@ class Stage:
         info = self.info()
         if not info:
             return
+        merged_of: dict[str | None, str] = {}  # the rows of a batch mostly carry one backend_info: merged once
         for r in batch:
-            merged = json.loads(r["backend_info"]) if r.get("backend_info") else {}
-            merged.update(info)
-            r["backend_info"] = json.dumps(merged, sort_keys=True, default=str)
+            before = r.get("backend_info") or None
+            if before not in merged_of:
+                merged = json.loads(before) if before else {}
+                merged.update(info)
+                merged_of[before] = json.dumps(merged, sort_keys=True, default=str)
+            r["backend_info"] = merged_of[before]
 
     def __call__(self, batch: Batch) -> Batch:
         self._record_info(batch)
@@ -130,7 +134,7 @@ class Stage:
         return batch
 
     def _process_isolated(self, rows: Batch) -> None:
-        before = copy.deepcopy(rows)  # what each row was before the batch attempt touched it
+        before = [plain_copy(r) for r in rows]  # what each row was before the batch attempt touched it
         try:
             self.process(rows)
             return
@@ -148,6 +152,26 @@ class Stage:
                 fail(row, exc)
 
 
+_ATOMS = (str, int, float, bool, type(None), bytes)
+
+
+def plain_copy(value: Any) -> Any:
+    """A deep copy of a record's values (dicts, lists and scalars, as Arrow gives them) without deepcopy's
+    bookkeeping, several times faster; anything else (an array a stage put in a row) goes to deepcopy.
+    Unlike deepcopy, two references to one list become two lists: a row's values are never meant to be
+    shared."""
+    kind = type(value)
+    if kind in _ATOMS:
+        return value
+    if kind is dict:  # most values of a record are scalars: those are not passed down a call
+        return {k: v if type(v) in _ATOMS else plain_copy(v) for k, v in value.items()}
+    if kind is list:
+        return [v if type(v) in _ATOMS else plain_copy(v) for v in value]
+    if kind is tuple:
+        return tuple(plain_copy(v) for v in value)
+    return copy.deepcopy(value)
+
+
 def _restore(row: Row, clean: Row) -> None:
     row.clear()
-    row.update(copy.deepcopy(clean))
+    row.update(plain_copy(clean))

@@ -14,7 +14,7 @@ import numpy as np
 from schemas.rle import decode_mask
 from schemas.status import Status
 from stages.base import Batch, Resources, Stage
-from stages.quality.score import QualityThresholds, quality, read_signals
+from stages.quality.score import QualityThresholds, quality, read_signals, rle_window
 from stages.segment.base import PartRequest, Segmenter, clip_to_box
 from storage.datafiles import load_rgb
 
@@ -63,7 +63,7 @@ class QualityStage(Stage):
                 continue
             path = row["rgb_path"]
             if path not in images:
-                images[path] = load_rgb(path)
+                images[path] = load_rgb(path, copy=False)
             idx.append(i)
             requests.append(PartRequest(images[path], row["object_label"] or "", row["part"],
                                         tuple(row["object_box"]), row["task"], row))
@@ -74,17 +74,28 @@ class QualityStage(Stage):
         return out
 
     def process(self, rows: Batch) -> None:
-        masks = [decode_mask(r["mask"]) if r.get("mask") else None for r in rows]
+        # The masks the segment stage of this actor just encoded are handed over, not decoded (schemas/rle.py).
+        masks = [decode_mask(r["mask"], shared=True) if r.get("mask") else None for r in rows]
         crosses = self._cross_masks(rows, masks)
+        objects: dict[tuple, np.ndarray] = {}  # an item's records share their object's mask: decoded once
         for row, mask, cross in zip(rows, masks, crosses, strict=True):
             if mask is None:
                 row["quality"] = quality(None, self.thresholds)
                 continue
-            obj = decode_mask(row["object_mask"]) if row.get("object_mask") else None
+            obj = None
+            rles = [row["mask"]]
+            if row.get("object_mask"):
+                rle = row["object_mask"]
+                key = (tuple(rle["size"]), rle["counts"])
+                if key not in objects:
+                    objects[key] = decode_mask(rle, shared=True)
+                obj = objects[key]
+                rles.append(rle)
             signals = read_signals(
                 mask, obj, tuple(row["object_box"]) if row.get("object_box") is not None else None,
                 detection_score=row.get("object_score"), mask_score=row.get("mask_score"),
                 part_round=row.get("part_round") or 0,
                 grasp_scores=[float(g["score"]) for g in row.get("grasps") or []], cross_mask=cross,
+                window=rle_window(rles) if cross is None else None,
             )
             row["quality"] = quality(signals, self.thresholds, grasp_failed=row["status"] == Status.NO_GRASP.value)

@@ -52,8 +52,8 @@ def box_mask(shape: tuple[int, int], box: tuple[float, float, float, float]) -> 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two bool masks (0 when both are empty)."""
-    union = int(np.logical_or(a, b).sum())
-    return int(np.logical_and(a, b).sum()) / union if union else 0.0
+    union = np.count_nonzero(np.logical_or(a, b))
+    return np.count_nonzero(np.logical_and(a, b)) / union if union else 0.0
 
 
 def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
@@ -64,6 +64,18 @@ def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.
     out = np.zeros_like(mask, dtype=bool)
     out[y0:y1, x0:x1] = mask[y0:y1, x0:x1]
     return out
+
+
+def within_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
+    """`clip_to_box(mask, box)`, except that a bool mask with no pixel outside the box (a segmenter that
+    clips its own masks) is returned as it is, not copied."""
+    if mask.dtype == np.bool_ and mask.ndim == 2:
+        h, w = mask.shape
+        x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+        x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+        if np.count_nonzero(mask) == np.count_nonzero(mask[y0:y1, x0:x1]):
+            return mask
+    return clip_to_box(mask, box)
 
 
 class Segmenter(Protocol):

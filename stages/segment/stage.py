@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from schemas.status import Status
 from stages.base import Batch, Row, Stage
 from stages.ground.base import Grounder, GroundingError, PartChoice, check_mode, record_grounding_error
 from stages.ground.vision import part_questions
-from stages.segment.base import OBJECT_PART, PartRequest, Segmenter, clip_to_box, mask_iou
+from stages.segment.base import OBJECT_PART, PartRequest, Segmenter, mask_iou, within_box
 from storage.datafiles import load_rgb
 
 REPROMPT_MODES = ("full", "no_whole_object_check")  # the modes that re-prompt
@@ -112,7 +113,7 @@ class SegmentStage(Stage):
 
     def _image(self, images: dict[str, np.ndarray], path: str) -> np.ndarray:
         if path not in images:
-            images[path] = load_rgb(path)
+            images[path] = load_rgb(path, copy=False)  # read-only: the decode cache's, as the detector had it
         return images[path]
 
     def _object_masks(self, searches: list[_PartSearch], images: dict[str, np.ndarray]) -> None:
@@ -130,10 +131,10 @@ class SegmentStage(Stage):
             requests.append(PartRequest(self._image(images, path), label or "", OBJECT_PART, box,
                                         group[0].row["task"], group[0].row))
         for req, res, group in zip(requests, self.segmenter.segment(requests), keys.values(), strict=True):
-            mask = None if res is None else clip_to_box(res.mask, req.object_box)
+            mask = None if res is None else within_box(res.mask, req.object_box)
             if mask is None or not mask.any():
                 continue
-            rle = encode_mask(mask)
+            rle = encode_mask(mask, keep=True)  # the quality stage reads it back (schemas/rle.py)
             for s in group:
                 s.object_mask, s.row["object_mask"] = mask, rle
 
@@ -149,7 +150,7 @@ class SegmentStage(Stage):
         searches = []
         questions = [()] * len(rows)
         if self.mode != "vlm_only":  # (task, object), with the object's crop for a vision grounder
-            questions = part_questions(self.grounder, rows, images, load_rgb)
+            questions = part_questions(self.grounder, rows, images, partial(load_rgb, copy=False))
             self.grounder.prefetch([("choose_part", q) for q in questions])
         for row, question in zip(rows, questions, strict=True):
             search = _PartSearch(row)
@@ -171,7 +172,7 @@ class SegmentStage(Stage):
                 requests.append(PartRequest(images[path], obj, name, tuple(s.row["object_box"]), s.row["task"], s.row))
             results = self.segmenter.segment(requests)
             for s, req, res in zip(active, requests, results, strict=True):
-                mask = None if res is None else clip_to_box(res.mask, req.object_box)
+                mask = None if res is None else within_box(res.mask, req.object_box)
                 whole = self._is_whole(s, mask) if mask is not None and mask.any() else None
                 if whole is not None:
                     if s.whole is None:
@@ -182,7 +183,7 @@ class SegmentStage(Stage):
                 elif mask is not None and mask.any():
                     row = s.row
                     row["part"], row["part_reason"], row["part_round"] = req.part_name, s.reason, s.round
-                    row["mask"], row["mask_score"] = encode_mask(mask), float(res.score)
+                    row["mask"], row["mask_score"] = encode_mask(mask, keep=True), float(res.score)
                     s.done = True
                 elif not s.queue:
                     self._next_round(s)
@@ -192,7 +193,7 @@ class SegmentStage(Stage):
                 # Every name gave the whole object: keep the first (quality flags it whole_object).
                 name, reason, rnd, mask, score = s.whole
                 row["part"], row["part_reason"], row["part_round"] = name, reason, rnd
-                row["mask"], row["mask_score"] = encode_mask(mask), score
+                row["mask"], row["mask_score"] = encode_mask(mask, keep=True), score
             if row["status"] == Status.PENDING.value and row["mask"] is None:
                 row["status"] = Status.NO_PART.value
                 row["error"] = f"no mask for any part name tried: {row['parts_tried']}"

@@ -26,7 +26,9 @@ Per backend, on the same synthesized UMD-layout images (`oval synth umd`, 640x48
           the backend's batch size, on images already decoded, on exactly the work the run did (one request per
           image for a detector; for a segmenter one whole-object request per object box, as the segment stage's
           whole-object check makes, and one per part tried),
-          timed after a one-request warm-up. --repeat N interleaves N inside runs with N bare passes and
+          timed cold, as the run's actor meets its first batch cold (the ratio's figure), then once more
+          warm (printed beside it: the steady state a long run reaches). --repeat N interleaves N inside
+          runs with N bare passes and
           keeps the best of each (the machine's load changes under both). sam's part boxes come from a tiny
           OWLv2 (32 px) inside the run; bare runs SAM alone, with the object box as the prompt.
 images/s = images / seconds; ratio = inside (stage_ms) / bare (pre + forward). Goal: >= 0.90.
@@ -57,6 +59,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from stages.context import RunContext  # noqa: E402
 from stages.detect.base import DETECTORS, DetectRequest  # noqa: E402
 from stages.segment.base import OBJECT_PART, SEGMENTERS, PartRequest  # noqa: E402
 from storage.datafiles import load_rgb  # noqa: E402
@@ -228,6 +231,7 @@ class Bare:
     forward_s: float
     images: int = 0
     requests: int = 0
+    warm_s: float = 0.0  # the same pass again, every kernel and allocation warm
 
 
 def bare_child(backend: str, spec: str, out: str, options: dict) -> None:
@@ -240,9 +244,11 @@ def bare_child(backend: str, spec: str, out: str, options: dict) -> None:
     recs = read_records(out).to_pylist()
     images = {p: load_rgb(p) for p in {r["rgb_path"] for r in recs}}
     requests = workload(backend, recs, images)
-    model = load_bare(backend, spec, requests, args, options.get("part_detector"))
-    bare = bare_pass(backend, model, requests, args.device)
+    model = load_bare(backend, spec, args, options.get("part_detector"))
+    bare = bare_pass(backend, model, requests, args.device)  # cold, as the run's actor is on its first batch
+    warm = bare_pass(backend, model, requests, args.device)
     print(json.dumps({"pre_s": bare.pre_s, "forward_s": bare.forward_s, "images": len(images),
+                      "warm_s": warm.pre_s + warm.forward_s,
                       "requests": len(requests), "threads": torch.get_num_threads(), "nice": os.nice(0)}))
 
 
@@ -257,7 +263,7 @@ def bare_in_subprocess(backend: str, spec: str, out: Path, args, part_detector: 
     if proc.returncode != 0:
         raise SystemExit(f"error: the bare pass of {spec} failed:\n{proc.stderr[-3000:]}")
     got = json.loads(proc.stdout.strip().splitlines()[-1])
-    return Bare(got["pre_s"], got["forward_s"], got["images"], got["requests"])
+    return Bare(got["pre_s"], got["forward_s"], got["images"], got["requests"], got["warm_s"])
 
 
 def _same_env(args) -> dict[str, str]:
@@ -400,15 +406,14 @@ def workload(backend: str, records: list[dict], images: dict[str, np.ndarray]) -
     return out
 
 
-def load_bare(backend: str, spec: str, requests: list, args, part_detector: str | None) -> Any:
-    """The backend object, set up and warmed up on one request (its processor and model are what bare uses)."""
+def load_bare(backend: str, spec: str, args, part_detector: str | None) -> Any:
+    """The backend object, set up (its processor and model are what bare uses); not warmed up."""
     opts: dict[str, Any] = {"device": args.device, "dtype": args.dtype, "batch_size": args.batch_size}
     if backend == "sam":
         opts["part_detector"] = part_detector  # constructed (and loaded) but not used by the bare loop
     reg = DETECTORS if KIND[backend] == "detector" else SEGMENTERS
-    model = reg.create(spec, **opts)
+    model = reg.create(spec, context=RunContext(make_detector=DETECTORS.create), **opts)
     model.setup()
-    BARE[backend](model, requests[:1], Clock(args.device))
     return model
 
 
@@ -479,13 +484,14 @@ def main() -> None:
                 "bare_ips": n / bare_s, "bare_fwd_ips": n / bare.forward_s, "bare_pre_share": bare.pre_s / bare_s,
                 "inside_ips": n / inside["stage_s"], "wall_ips": n / inside["wall_s"],
                 "ratio": bare_s / inside["stage_s"], "statuses": inside["statuses"], "build_s": built,
-                "load_now": os.getloadavg()[0],
+                "load_now": os.getloadavg()[0], "bare_warm_ips": n / bare.warm_s if bare.warm_s else float("nan"),
             }
             spread_in = ", ".join(f"{x['stage_s']:.1f}" for x in insides)
             spread_bare = ", ".join(f"{b.pre_s + b.forward_s:.1f}" for b in bares)
             rows.append(row)
             print(f"  {backend}: {row['params_M']:.0f} M params (built in {built:.0f} s); {n} images, "
-                  f"{len(requests)} requests; bare {bare.pre_s:.1f} s pre + {bare.forward_s:.1f} s forward; "
+                  f"{len(requests)} requests; bare {bare.pre_s:.1f} s pre + {bare.forward_s:.1f} s forward "
+                  f"(again, warm: {bare.warm_s:.1f} s); "
                   f"inside stage {inside['stage_s']:.1f} s, wall {inside['wall_s']:.1f} s "
                   f"(process {inside['process_s']:.1f} s); statuses {inside['statuses']}; "
                   f"every pass: inside stage [{spread_in}] s, bare [{spread_bare}] s; "
@@ -493,11 +499,11 @@ def main() -> None:
             shutil.rmtree(path, ignore_errors=True)
         print()
         print(f"{'backend':16s} {'M params':>8s} {'req':>4s} {'bare img/s':>10s} {'(fwd only)':>10s} {'pre %':>6s} "
-              f"{'inside img/s':>12s} {'wall img/s':>10s} {'inside/bare':>11s}")
+              f"{'inside img/s':>12s} {'wall img/s':>10s} {'inside/bare':>11s} {'warm bare img/s':>15s}")
         for r in rows:
             print(f"{r['backend']:16s} {r['params_M']:8.0f} {r['requests']:4d} {r['bare_ips']:10.3f} "
                   f"{r['bare_fwd_ips']:10.3f} {100 * r['bare_pre_share']:6.1f} {r['inside_ips']:12.3f} "
-                  f"{r['wall_ips']:10.3f} {r['ratio']:11.2f}")
+                  f"{r['wall_ips']:10.3f} {r['ratio']:11.2f} {r['bare_warm_ips']:15.3f}")
     finally:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -191,16 +191,16 @@ def open_staging(out: str | Path) -> Location:
 
 
 def close_staging(staging: str | Path) -> None:
-    """Remove this run's staging folder (what is left there was never committed)."""
-    staging = location(staging)
-    if isinstance(staging, ObjectPath):
-        staging.remove_tree()
+    """Remove the staging folder, this run's and any other's (called under the run lock, so every other one
+    is a dead run's; what a late worker of a killed run wrote there since this run began goes too)."""
+    root = location(staging).parent
+    if isinstance(root, ObjectPath):
+        root.remove_tree()
         return
-    shutil.rmtree(staging, ignore_errors=True)
-    try:
-        staging.parent.rmdir()
-    except OSError:
-        pass  # not empty or gone: the next run's open_staging clears it
+    if root.is_symlink():
+        root.unlink()
+    else:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 def write_staged_shard(staging: str | Path, table: pa.Table) -> Location:

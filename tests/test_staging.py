@@ -84,3 +84,13 @@ def test_a_staging_link_in_a_hostile_run_folder_is_never_followed(tmp_path):
     (inner / ".staging" / "link").symlink_to(outside, target_is_directory=True)
     open_staging(inner)
     assert (outside / "keep.txt").exists()
+
+
+def test_a_run_ends_by_removing_every_staging_folder(tmp_path):
+    """Under the lock every other staging folder is a dead run's: the run's end removes them all."""
+    ours = open_staging(tmp_path)
+    dead = RunFolder(tmp_path).staging / "a-dead-runs-id"
+    dead.mkdir()
+    (dead / "shard-late.parquet").write_bytes(b"late")
+    close_staging(ours)
+    assert not RunFolder(tmp_path).staging.exists()

@@ -214,25 +214,31 @@ def _location(path: str | Path) -> Path | str:
     return path if is_uri(path) else Path(path)
 
 
-def read_manifest(path: str | Path) -> pa.Table:
-    """A manifest from Parquet, CSV or JSONL; relative paths in it are resolved against its folder. On
-    object storage (a URI), Parquet only."""
+def _manifest_file(path: str | Path) -> tuple[Path | str, str]:
+    """The manifest's location and its format's suffix, after the checks every reader makes."""
     p = _location(path)
     if not is_file(p):
         raise ManifestError(f"manifest not found: {p}")
     suffix = file_suffix(p)
     if is_uri(p) and suffix != ".parquet":
         raise ManifestError(f"{p}: a manifest in object storage must be Parquet")
+    if suffix not in (".csv", ".jsonl", ".ndjson", ".parquet"):
+        raise ManifestError(f"{p}: unknown manifest format {suffix!r} (use .parquet, .csv or .jsonl)")
+    return p, suffix
+
+
+def read_manifest(path: str | Path) -> pa.Table:
+    """A manifest from Parquet, CSV or JSONL; relative paths in it are resolved against its folder. On
+    object storage (a URI), Parquet only."""
+    p, suffix = _manifest_file(path)
     if suffix == ".parquet":
         try:
             with open_input(p) as fh:
                 table = pq.read_table(fh)
         except (pa.ArrowInvalid, OSError) as exc:
             raise ManifestError(f"{p}: not a readable Parquet file: {exc}") from exc
-    elif suffix in (".csv", ".jsonl", ".ndjson"):
-        table = _coerce(list(_rows_from_text(p)), p)
     else:
-        raise ManifestError(f"{p}: unknown manifest format {suffix!r} (use .parquet, .csv or .jsonl)")
+        table = _coerce(list(_rows_from_text(Path(p))), p)
     table = validate(table, p)
     if len(table) == 0:
         raise ManifestError(f"{p}: the manifest is empty")
@@ -244,14 +250,7 @@ def scan_manifest(path: str | Path, batch_rows: int = 4096) -> Iterator[pa.Table
     a reader's memory does not grow with the manifest: Parquet is read a batch at a time, CSV and JSONL are
     parsed as they are read. A duplicate item id across batches is found from 16-byte digests of the ids
     seen (storage/keys.py) and raised after the last batch: consume the whole scan before acting on it."""
-    p = _location(path)
-    if not is_file(p):
-        raise ManifestError(f"manifest not found: {p}")
-    suffix = file_suffix(p)
-    if is_uri(p) and suffix != ".parquet":
-        raise ManifestError(f"{p}: a manifest in object storage must be Parquet")
-    if suffix not in (".csv", ".jsonl", ".ndjson", ".parquet"):
-        raise ManifestError(f"{p}: unknown manifest format {suffix!r} (use .parquet, .csv or .jsonl)")
+    p, suffix = _manifest_file(path)
     seen: list[np.ndarray] = []
     row = 1
     for raw in _raw_batches(p, batch_rows):

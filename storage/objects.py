@@ -113,24 +113,23 @@ class ObjectPath:
         info = self._info()
         return info.size if info.type == pafs.FileType.File else None
 
-    def iterdir(self) -> Iterator[ObjectPath]:
-        """The objects and prefixes right under this one (empty when there are none)."""
+    def _listing(self) -> list[pafs.FileInfo]:
+        """What lies right under this prefix, sorted by name (empty when nothing does)."""
         fs, inner = self._fs()
         try:
             infos = fs.get_file_info(pafs.FileSelector(inner, allow_not_found=True, recursive=False))
         except OSError as exc:
             raise RunError(f"cannot list {self.uri}: {exc}") from exc
-        for info in sorted(infos, key=lambda i: i.path):
+        return sorted(infos, key=lambda i: i.path)
+
+    def iterdir(self) -> Iterator[ObjectPath]:
+        """The objects and prefixes right under this one (empty when there are none)."""
+        for info in self._listing():
             yield self / info.base_name
 
     def glob(self, pattern: str) -> Iterator[ObjectPath]:
         """The objects right under this prefix whose names match `pattern` (no recursion, no prefixes)."""
-        fs, inner = self._fs()
-        try:
-            infos = fs.get_file_info(pafs.FileSelector(inner, allow_not_found=True, recursive=False))
-        except OSError as exc:
-            raise RunError(f"cannot list {self.uri}: {exc}") from exc
-        for info in sorted(infos, key=lambda i: i.path):
+        for info in self._listing():
             if info.type == pafs.FileType.File and fnmatch.fnmatchcase(info.base_name, pattern):
                 yield self / info.base_name
 

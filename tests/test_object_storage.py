@@ -46,11 +46,9 @@ def s3_env():
         yield env
 
 
-@pytest.fixture(scope="module")
-def uploaded(s3_env, tmp_path_factory):
-    """A UMD sample under s3://BUCKET/data/: the files, and a manifest whose paths are relative to it."""
-    folder = tmp_path_factory.mktemp("s3umd")
-    root, manifest = make_umd(folder, scenes=3, seed=3)
+def _upload(s3_env, folder: Path, prefix: str, scenes: int, seed: int) -> tuple[Path, str, list[dict]]:
+    """A UMD sample under s3://BUCKET/<prefix>/: the files, and a manifest whose paths are relative to it."""
+    root, manifest = make_umd(folder, scenes=scenes, seed=seed)
     rows = read_manifest(manifest).to_pylist()
     for row in rows:
         for col in ("rgb_path", "depth_path", "label_path"):
@@ -58,9 +56,15 @@ def uploaded(s3_env, tmp_path_factory):
     local = write_manifest(pa.Table.from_pylist(rows, schema=read_manifest(manifest).schema), folder / "rel.parquet")
     s3 = admin_fs(s3_env)
     s3.create_dir(BUCKET)
-    pafs.copy_files(str(root), f"{BUCKET}/data/umd", destination_filesystem=s3)
-    pafs.copy_files(str(local), f"{BUCKET}/data/m.parquet", destination_filesystem=s3)
-    return root, f"s3://{BUCKET}/data/m.parquet", rows
+    pafs.copy_files(str(root), f"{BUCKET}/{prefix}/umd", destination_filesystem=s3)
+    pafs.copy_files(str(local), f"{BUCKET}/{prefix}/m.parquet", destination_filesystem=s3)
+    return root, f"s3://{BUCKET}/{prefix}/m.parquet", rows
+
+
+@pytest.fixture(scope="module")
+def uploaded(s3_env, tmp_path_factory):
+    """A UMD sample of 3 scenes under s3://BUCKET/data/."""
+    return _upload(s3_env, tmp_path_factory.mktemp("s3umd"), "data", scenes=3, seed=3)
 
 
 def test_the_manifest_and_its_files_read_from_s3(uploaded):
@@ -178,17 +182,8 @@ def test_label_resume_score_export_with_out_in_s3(uploaded, s3_env, tmp_path):
 @pytest.fixture(scope="module")
 def uploaded_bigger(s3_env, tmp_path_factory):
     """A UMD sample of 8 scenes under s3://BUCKET/big/, for a kill to land part way."""
-    folder = tmp_path_factory.mktemp("s3big")
-    root, manifest = make_umd(folder, scenes=8, seed=5)
-    rows = read_manifest(manifest).to_pylist()
-    for row in rows:
-        for col in ("rgb_path", "depth_path", "label_path"):
-            row[col] = "umd/" + str(Path(row[col]).relative_to(root))
-    local = write_manifest(pa.Table.from_pylist(rows, schema=read_manifest(manifest).schema), folder / "rel.parquet")
-    s3 = admin_fs(s3_env)
-    pafs.copy_files(str(root), f"{BUCKET}/big/umd", destination_filesystem=s3)
-    pafs.copy_files(str(local), f"{BUCKET}/big/m.parquet", destination_filesystem=s3)
-    return f"s3://{BUCKET}/big/m.parquet", rows
+    _, uri, rows = _upload(s3_env, tmp_path_factory.mktemp("s3big"), "big", scenes=8, seed=5)
+    return uri, rows
 
 
 def test_sigkill_leaves_a_lock_to_remove_by_hand_then_resume_gives_every_record_once(uploaded_bigger, s3_env,

@@ -10,7 +10,7 @@ from pipeline.records import finalize
 from schemas.record import records_table
 from schemas.rle import forget_masks
 from stages.base import Stage
-from storage.datafiles import clear_cache
+from storage.datafiles import one_batch
 from storage.errors import SpecError
 from storage.run_folder import write_staged_shard
 
@@ -42,11 +42,11 @@ class StageActor:
         # The decode cache holds this batch's files, and the mask hand-off (schemas/rle.py) its masks: made
         # once for all the group's stages, never kept past the batch (an actor's memory does not grow with
         # the corpus, and no batch reads another's).
-        clear_cache()
         forget_masks()
-        rows = batch.to_pylist()
-        for stage in self.stages:
-            rows = stage(rows)
+        with one_batch():
+            rows = batch.to_pylist()
+            for stage in self.stages:
+                rows = stage(rows)
         table = records_table(rows)
         if self.write_to is None:
             return table

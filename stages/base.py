@@ -134,7 +134,7 @@ class Stage:
         return batch
 
     def _process_isolated(self, rows: Batch) -> None:
-        before = [plain_copy(r) for r in rows]  # what each row was before the batch attempt touched it
+        before = [self._snapshot(r) for r in rows]  # what each row was before the batch attempt touched it
         try:
             self.process(rows)
             return
@@ -150,6 +150,12 @@ class Stage:
             except Exception as exc:  # noqa: BLE001 - one row's failure becomes its record status
                 _restore(row, clean)
                 fail(row, exc)
+
+    def _snapshot(self, row: Row) -> Snapshot:
+        """What a failed batch attempt may have changed in a row: the columns the stage writes (its contract;
+        the others it only reads), or every column for a stage that declares no `writes`."""
+        columns = (*self.writes, *EVERY_STAGE_WRITES) if self.writes else row
+        return Snapshot(frozenset(row), {k: plain_copy(row[k]) for k in columns if k in row})
 
 
 _ATOMS = (str, int, float, bool, type(None), bytes)
@@ -172,6 +178,13 @@ def plain_copy(value: Any) -> Any:
     return copy.deepcopy(value)
 
 
-def _restore(row: Row, clean: Row) -> None:
-    row.clear()
-    row.update(plain_copy(clean))
+@dataclass(frozen=True)
+class Snapshot:
+    keys: frozenset[str]  # the row's columns before the attempt
+    values: Row  # copies of the columns the attempt may have changed
+
+
+def _restore(row: Row, clean: Snapshot) -> None:
+    for key in [k for k in row if k not in clean.keys]:
+        del row[key]
+    row.update(plain_copy(clean.values))

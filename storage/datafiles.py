@@ -13,8 +13,9 @@ anything else (an 8-bit PNG would be read as millimetres and give nonsense heigh
 
 Several stages read the same files of an item (the detector, the segmenter and the grasp planner);
 a per-process cache of decoded files, keyed by path, size and mtime, keeps that to one decode. The cache
-is bounded in entries and in bytes; a stage actor empties it at the start of every batch
-(pipeline/actors.py), so it holds one batch's files at most. Callers get a copy, so they may change it,
+is bounded in entries and in bytes; a stage actor runs every batch in `one_batch()` (pipeline/actors.py),
+which empties it before and after, so it holds one batch's files at most, and in which each file is
+located (stat) once. Callers get a copy, so they may change it,
 unless they ask for the cached array itself (`copy=False`), which is read-only.
 
 Each file is read once for its decode: its header is checked (pixel limit, format) from the same bytes
@@ -32,7 +33,8 @@ import stat
 import struct
 import warnings
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -41,7 +43,7 @@ from pyarrow.fs import FileType
 
 from schemas.vocab import UMD_AFFORDANCES
 from storage.errors import InputError
-from storage.fs import file_info, is_file, is_uri, open_input, read_bytes, suffix
+from storage.fs import file_info, is_uri, open_input, read_bytes, suffix
 
 _UMD_IDS = np.array([0, *UMD_AFFORDANCES], dtype=np.int64)
 
@@ -52,6 +54,7 @@ CACHE_ENTRIES = 256  # a batch's files (3 an item); CACHE_BYTES is the bound tha
 CACHE_BYTES = 256 * 1024 * 1024
 _cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
 _cache_bytes = 0
+_located_in_batch: dict[str, tuple[Path | str, tuple[int | None, int | None]]] | None = None  # see one_batch
 
 # Depth formats, by the PIL mode of the file's header: 16-bit integers (millimetres) or 32-bit floats (metres).
 _DEPTH_MM_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
@@ -90,12 +93,35 @@ def _located(path: str | None, what: str) -> tuple[Path | str, tuple[int | None,
     return p, (st.st_size, st.st_mtime_ns)
 
 
+@contextmanager
+def one_batch() -> Iterator[None]:
+    """A stage actor's batch: the decode cache starts and ends empty (it never holds another batch's
+    files), and each file is located (stat) once in the batch, not once per stage that reads it."""
+    global _located_in_batch
+    clear_cache()
+    _located_in_batch = {}
+    try:
+        yield
+    finally:
+        _located_in_batch = None
+        clear_cache()
+
+
+def _located_once(path: str | None, what: str) -> tuple[Path | str, tuple[int | None, int | None]]:
+    if _located_in_batch is None or not path:
+        return _located(path, what)
+    found = _located_in_batch.get(path)
+    if found is None:
+        found = _located_in_batch[path] = _located(path, what)  # a missing file raises: not remembered
+    return found
+
+
 def _cached(kind: str, path: str | None, what: str, decode: Callable[[Path | str], np.ndarray],
             copy: bool = True) -> np.ndarray:
     """The decoded file, from the cache when its path, size and mtime are those of an entry. With `copy`
     False, the cached array itself (read-only), or the decoded one when it is too large to keep."""
     global _cache_bytes
-    p, stamp = _located(path, what)
+    p, stamp = _located_once(path, what)
     key = (kind, str(p), *stamp)
     hit = _cache.get(key)
     if hit is None:
@@ -148,12 +174,7 @@ def image_header(p: Path | str, what: str, limit: int | None = None, data: bytes
 
 
 def _exists(path: str | None, what: str) -> Path | str:
-    if not path:
-        raise InputError(f"no {what} path")
-    p: Path | str = path if is_uri(path) else Path(path)
-    if not is_file(p):
-        raise InputError(f"{what} file not found: {path}")
-    return p
+    return _located_once(path, what)[0]
 
 
 def _decode_bytes(data: bytes, flags: int) -> np.ndarray | None:

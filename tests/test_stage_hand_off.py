@@ -6,6 +6,7 @@ shortcut gives exactly what the long way gives."""
 from __future__ import annotations
 
 import copy
+from collections import Counter
 from functools import partial
 
 import numpy as np
@@ -60,16 +61,25 @@ def test_fused_stages_make_the_records_that_separate_actors_make(corpus, tmp_pat
     assert _without_timing(fused) == _without_timing(table)
 
 
-def test_an_actor_empties_the_decode_cache_and_the_kept_masks_every_batch(corpus, tmp_path):
+def test_an_actor_decodes_and_locates_each_file_once_a_batch_and_keeps_none_after(corpus, tmp_path, monkeypatch):
     _, manifest = corpus
     config = load_config(overrides={"grasp": {"backend": "none"}})
     actor = _actor(config, tmp_path, stage_names(config))
-    actor(manifest.slice(0, 4))
-    entries_after_4 = datafiles.cache_stats()[0]
-    assert entries_after_4 == 2 * 4  # rgb and label of each item (depth is only header-checked)
-    actor(manifest.slice(4, 1))
-    assert datafiles.cache_stats()[0] == 2  # the last batch's files only
-    datafiles.clear_cache()
+    decoded, located = Counter(), Counter()
+    for name in ("_decode_rgb", "_decode_label"):
+        real = getattr(datafiles, name)
+        monkeypatch.setattr(datafiles, name, lambda p, real=real: (decoded.update([str(p)]), real(p))[1])
+    real_located = datafiles._located
+    monkeypatch.setattr(datafiles, "_located", lambda p, what: (located.update([p]), real_located(p, what))[1])
+    batch = manifest.slice(0, 4)
+    records = actor(batch)
+    assert len(records) == sum(len(t) for t in batch.column("tasks").to_pylist())
+    files = [*batch.column("rgb_path").to_pylist(), *batch.column("label_path").to_pylist()]
+    assert dict(decoded) == dict.fromkeys(files, 1)  # every stage reads them; each decoded once
+    assert set(located.values()) == {1} and len(located) == 3 * 4  # rgb, label and depth: one stat each
+    assert datafiles.cache_stats() == (0, 0)  # nothing kept past the batch
+    actor(manifest.slice(0, 1))
+    assert decoded[files[0]] == 2  # the next batch decodes again: no batch reads another's
     forget_masks()
 
 

@@ -11,7 +11,6 @@ from stages.detect.base import Detector, DetectRequest
 from storage.datafiles import (
     DEFAULT_MAX_IMAGE_PIXELS,
     check_depth,
-    check_image,
     load_label,
     load_rgb,
     set_max_image_pixels,
@@ -79,9 +78,10 @@ class DetectStage(Stage):
         for recs in groups.values():
             first = recs[0]
             try:
-                # Every file's header first (size, pixel limit, format): nothing is decoded for a bad item.
-                check_inputs(first, check_image(first["rgb_path"], "rgb", self.max_image_pixels))
+                # Each file's header (size, pixel limit, format) is checked from its bytes before it is
+                # decoded (storage/datafiles.py); the rgb first, whose size the depth and label must have.
                 image = load_rgb(first["rgb_path"], copy=False)  # read-only: shared with the later stages
+                check_inputs(first, image.shape[:2])
                 names = list(first.get("objects") or self.vocabulary)
                 if not names:
                     raise InputError(

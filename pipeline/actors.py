@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 
 import pyarrow as pa
@@ -23,6 +24,7 @@ class StageActor:
     """
 
     def __init__(self, builds: Sequence[Callable[[], Stage]], write_to: str | None = None):
+        opencv_threads_as_omp()
         # A backend that cannot be built or loaded (a missing checkpoint) is a usage error: kept and raised
         # from the first batch, so that it reaches the driver as the SpecError it is. Raised here, in the
         # actor's creation, Ray would report only the actor's death, with the cause as text.
@@ -51,6 +53,17 @@ class StageActor:
         if self.write_to is None:
             return table
         return write_records(self.write_to, table)
+
+
+def opencv_threads_as_omp() -> None:
+    """OpenCV's thread pool as large as the worker's CPUs. Ray gives each worker OMP_NUM_THREADS = its CPUs
+    (torch follows it), but OpenCV sizes its own pool to the machine: on N cores, N one-CPU actors would
+    each decode, convert and label components with N threads, fighting over the cores."""
+    threads = os.environ.get("OMP_NUM_THREADS", "")
+    if threads.isdigit() and int(threads) > 0:
+        import cv2
+
+        cv2.setNumThreads(int(threads))
 
 
 WRITTEN_SCHEMA = pa.schema([("shard", pa.string()), ("records", pa.int64())])

@@ -30,9 +30,10 @@ def encode_mask(mask: np.ndarray, *, keep: bool = False) -> dict[str, Any]:
     global _kept_bytes
     if mask.ndim != 2:
         raise ValueError(f"mask must be 2-D, got shape {mask.shape}")
-    # A bool mask is already 0/1 bytes: viewed as uint8, it is copied once (into column order), not twice.
-    as_bytes = mask.view(np.uint8) if mask.dtype == np.bool_ else mask.astype(np.uint8)
-    rle = mask_utils.encode(np.asfortranarray(as_bytes))
+    if mask.dtype == np.bool_ and mask.size:
+        rle = mask_utils.frPyObjects({"counts": run_lengths(mask), "size": list(mask.shape)}, *mask.shape)
+    else:
+        rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
     out = {"size": [int(rle["size"][0]), int(rle["size"][1])], "counts": rle["counts"].decode("ascii")}
     if keep and mask.dtype == np.bool_ and mask.nbytes <= KEPT_BYTES:
         view = mask.view()
@@ -44,6 +45,46 @@ def encode_mask(mask: np.ndarray, *, keep: bool = False) -> dict[str, Any]:
             while _kept_bytes > KEPT_BYTES:
                 _kept_bytes -= _kept.popitem(last=False)[1].nbytes
     return out
+
+
+def pixel_bounds(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1), the smallest box that holds a 2-D mask's set pixels; None for an empty mask. From
+    two reductions (any row, any column), several times faster than the coordinates of every pixel."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if not len(rows):
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
+def run_lengths(mask: np.ndarray) -> list[int]:
+    """The uncompressed COCO counts of a non-empty 2-D bool mask (alternating runs of 0s and 1s in column
+    order, starting with 0s), found from the window that holds its set pixels: a part mask covers a small
+    share of the image, and a pass over the whole image in column order (a transposed copy) costs ~10x more."""
+    h, w = mask.shape
+    bounds = pixel_bounds(mask)
+    if bounds is None:
+        return [h * w]
+    x0, y0, x1, y1 = bounds
+    # The window's columns, each between two unset pixels, in one flat run: a step up starts a run of 1s,
+    # a step down ends it.
+    tall = y1 - y0 + 2
+    padded = np.zeros((x1 - x0, tall), dtype=np.int8)
+    padded[:, 1:-1] = mask[y0:y1, x0:x1].T
+    steps = np.diff(padded.ravel())
+    at = np.flatnonzero(steps) + 1  # positions (in `padded`) of a run's first 1 or first 0 after it
+    at = (x0 + at // tall) * h + y0 + at % tall - 1  # the same positions in the whole image's column order
+    starts, ends = at[0::2], at[1::2]
+    # A run that ends at the bottom of a column where the next column's run starts at its top is one run.
+    joined = ends[:-1] == starts[1:]
+    if joined.any():
+        starts, ends = starts[np.r_[True, ~joined]], ends[np.r_[~joined, True]]
+    counts = np.empty(2 * len(starts) + 1, dtype=np.int64)
+    counts[0] = starts[0]
+    counts[1::2] = ends - starts
+    counts[2:-1:2] = starts[1:] - ends[:-1]
+    counts[-1] = h * w - ends[-1]
+    return (counts if counts[-1] else counts[:-1]).tolist()
 
 
 def forget_masks() -> None:

@@ -252,3 +252,12 @@ def test_every_record_gets_a_quality_whatever_its_status():
     QualityStage()([row, done])
     assert row["quality"] == {"score": 0.0, "flags": ["no_mask"]} and row["status"] == "no_object"
     assert done["quality"]["flags"] == ["no_grasp"] and done["stage_ms"]["quality"] >= 0.0
+
+
+def test_components_count_8_connected_regions_and_the_largest_share():
+    mask = np.zeros((6, 8), bool)
+    mask[0:2, 0:2] = True  # 4 px
+    mask[2, 2] = True  # touches the first diagonally: the same region (8-connected)
+    mask[4:6, 5:8] = True  # 6 px, apart
+    mask[0, 7] = True  # 1 px, apart
+    assert components(mask) == (3, 6 / 12)

@@ -20,7 +20,7 @@ from pipeline.config import load_config
 from schemas.rle import decode_mask, encode_mask, forget_masks, mask_bounds
 from stages.base import plain_copy
 from stages.quality.score import box_area, components, read_signals, rle_window
-from stages.segment.base import box_mask, clip_to_box, within_box
+from stages.segment.base import box_mask, cleared_outside, clip_to_box, within_box
 from storage import datafiles
 from storage.errors import InputError
 from tests.helpers.umd_data import make_umd
@@ -137,6 +137,16 @@ def test_within_box_is_clip_to_box_and_copies_only_what_it_must():
     assert kept > 0
     soft = np.full((4, 4), 0.9, np.float32)  # not a bool mask: always clipped into a new bool array
     assert within_box(soft, (0, 0, 4, 4)).dtype == bool
+
+
+def test_cleared_outside_is_clip_to_box_in_place():
+    rng = np.random.default_rng(3)
+    boxes = [(-5.0, -5.0, 100.0, 100.0), (2.5, 1.2, 7.7, 9.9), (30.0, 30.0, 40.0, 40.0), (5.0, 5.0, 5.0, 9.0)]
+    for (mask, _, _), box in [*_random_masks(rng), *(((rng.random((20, 24)) < 0.5, None, None), b) for b in boxes)]:
+        want = clip_to_box(mask, box)
+        mine = mask.copy()
+        got = cleared_outside(mine, box)
+        assert got is mine and np.array_equal(got, want)
 
 
 def _whole_image_signals(mask, obj, box, cross):

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
+from schemas.rle import pixel_bounds
 from stages.base import Resources
 from stages.detect.base import DETECTORS, Detections, DetectRequest
 from storage.datafiles import load_label
@@ -29,12 +28,11 @@ class GroundTruthDetector:
         for req in requests:
             h, w = req.image.shape[:2]
             label = load_label(req.row.get("label_path"), (h, w), copy=False)
-            ys, xs = np.nonzero(label > 0)
-            if len(xs) == 0 or not req.names:
+            box = pixel_bounds(label > 0)
+            if box is None or not req.names:
                 out.append(Detections())
                 continue
-            box = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
-            out.append(Detections([box], [1.0], [req.names[0]]))
+            out.append(Detections([list(box)], [1.0], [req.names[0]]))
         return out
 
     def info(self) -> dict[str, Any]:

@@ -74,8 +74,8 @@ def components(mask: np.ndarray) -> tuple[int, float]:
     total = int(np.count_nonzero(mask))
     if total == 0:
         return 0, 0.0
-    n, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    areas = stats[1:, cv2.CC_STAT_AREA]
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)  # areas counted below: no stats
+    areas = np.bincount(labels.ravel(), minlength=n)[1:]
     return int(n - 1), float(areas.max()) / total
 
 

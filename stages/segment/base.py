@@ -66,6 +66,22 @@ def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.
     return out
 
 
+def cleared_outside(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
+    """`clip_to_box` in place, for a bool mask the caller has just made (e.g. `label == id`): no second
+    image-sized array (each new one costs page faults, several times the zeroing itself)."""
+    h, w = mask.shape
+    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    if x0 >= x1 or y0 >= y1:
+        mask[...] = False
+        return mask
+    mask[:y0] = False
+    mask[y1:] = False
+    mask[y0:y1, :x0] = False
+    mask[y0:y1, x1:] = False
+    return mask
+
+
 def within_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
     """`clip_to_box(mask, box)`, except that a bool mask with no pixel outside the box (a segmenter that
     clips its own masks) is returned as it is, not copied."""

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from stages.hf import HFBackend, check_range, chunks, crop_window, to_pil
-from stages.segment.base import SEGMENTERS, PartMask, PartRequest, clip_to_box, part_phrase
+from stages.segment.base import SEGMENTERS, PartMask, PartRequest, cleared_outside, part_phrase
 from storage.errors import SpecError
 
 DEFAULT_CHECKPOINT = "CIDAS/clipseg-rd64-refined"
@@ -31,7 +31,7 @@ def heatmap_to_mask(
     resized = cv2.resize(probs.astype(np.float32), (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
     full = np.zeros(shape, dtype=np.float32)
     full[y0:y1, x0:x1] = resized
-    mask = clip_to_box(full >= threshold, object_box)
+    mask = cleared_outside(full >= threshold, object_box)
     score = float(full[mask].mean()) if mask.any() else 0.0
     return mask, score
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from schemas.vocab import UMD_AFFORDANCE_IDS
 from stages.base import Resources
-from stages.segment.base import SEGMENTERS, PartMask, PartRequest, box_mask, clip_to_box
+from stages.segment.base import SEGMENTERS, PartMask, PartRequest, box_mask, cleared_outside
 from storage.datafiles import load_label
 from storage.errors import InputError, SpecError
 
@@ -32,7 +32,7 @@ class GroundTruthSegmenter:
             path = req.row.get("label_path")
             label = load_label(path, req.image.shape[:2], copy=False)  # only read
             if req.whole_object:
-                mask = clip_to_box(label > 0, req.object_box)
+                mask = cleared_outside(label > 0, req.object_box)
                 out.append(PartMask(mask if mask.any() else box_mask(label.shape, req.object_box), 1.0))
                 continue
             if str(path).endswith(".mat"):
@@ -41,7 +41,7 @@ class GroundTruthSegmenter:
                 mask = label == UMD_AFFORDANCE_IDS[req.task]
             else:
                 mask = label > 0
-            mask = clip_to_box(mask, req.object_box)
+            mask = cleared_outside(mask, req.object_box)  # a new array: cleared in place
             out.append(PartMask(mask, 1.0) if mask.any() else None)
         return out
 

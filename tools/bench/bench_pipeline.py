@@ -3,11 +3,12 @@ bare per-item work.
 
 Each size runs `oval label` in a fresh subprocess (its own local Ray) while this script samples the
 resident memory of the whole process tree (driver + Ray workers) and of the driver alone. The
-manifest reuses a small set of synthesized frames under distinct item ids, so the per-item work is real
-and the corpus size is what varies.
+manifest reuses a set of synthesized frames (more than a batch holds) under distinct item ids, so the
+per-item work is real and the corpus size is what varies.
 
 Around each size, the same items' bare work runs with no Ray and no pipeline, in `--workers` plain
-processes on the same cores: decode the rgb and label, check the depth header (decode the depth too
+processes on the same cores, with the stage actors' OpenCV threads (one each) and at the same priority as
+`oval label`'s workers: decode the rgb and label, check the depth header (decode the depth too
 when grasps are on), the gt box and masks, their RLE, and the grasp planner when it is on. `oval label`'s
 items/s is reported as a share of that (the physical limit of this machine for this work: the faster of a
 measure just before and one just after `oval label`), and as a
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -87,7 +89,10 @@ def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
            "--segmenter", "gt", "--grounding", "table:builtin", "--grasp", grasp, "--workers", str(workers),
            "--no-progress"]
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Ray starts its workers at nice 15; the bare processes run at the priority they were started with: both
+    # at normal priority, or on a shared machine the other users' processes decide the ratio.
+    env = {**os.environ, "RAY_worker_niceness": "0"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     with TreeMemory(proc.pid) as mem:
         stdout, stderr = proc.communicate()
     wall = time.perf_counter() - start
@@ -112,12 +117,10 @@ def _bare_items(rows: list[dict], grasp: str, records: bool = False) -> int:
     """The per-item work of the gt pipeline, in plain Python (one process's share of the items). With
     `records`, also what else a record holds that costs compute: the object mask and its RLE, and the
     quality signals and score of each part mask."""
-    import numpy as np
-
-    from schemas.rle import encode_mask
+    from schemas.rle import encode_mask, pixel_bounds
     from schemas.vocab import UMD_AFFORDANCE_IDS
     from stages.quality.score import QualityThresholds, quality, read_signals, rle_window
-    from stages.segment.base import clip_to_box
+    from stages.segment.base import cleared_outside
     from storage.datafiles import check_depth, clear_cache, load_depth, load_label, load_rgb
 
     thresholds = QualityThresholds()
@@ -129,18 +132,17 @@ def _bare_items(rows: list[dict], grasp: str, records: bool = False) -> int:
         planner = GRASP_PLANNERS.create(grasp)
         planner.setup()
     for row in rows:
-        clear_cache()  # as in the pipeline, whose decode cache misses on a cycle of 48 frames x 3 files
+        clear_cache()  # each item decoded (the pipeline empties its cache every batch; no batch repeats a frame)
         rgb = load_rgb(row["rgb_path"])
         shape = rgb.shape[:2]
         label = load_label(row["label_path"], shape)
         depth = load_depth(row["depth_path"], shape) if planner else check_depth(row["depth_path"], shape)
-        ys, xs = np.nonzero(label > 0)
-        box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        box = pixel_bounds(label > 0)  # the gt detector's box
         if records:
-            obj = clip_to_box(label > 0, box)
+            obj = cleared_outside(label > 0, box)
             obj_rle = encode_mask(obj)
         for task in row["tasks"]:
-            mask = clip_to_box(label == UMD_AFFORDANCE_IDS[task], box)
+            mask = cleared_outside(label == UMD_AFFORDANCE_IDS[task], box)
             rle = encode_mask(mask)
             if records:
                 signals = read_signals(mask, obj, box, detection_score=1.0, mask_score=1.0,
@@ -151,6 +153,13 @@ def _bare_items(rows: list[dict], grasp: str, records: bool = False) -> int:
     return len(rows)
 
 
+def _one_thread() -> None:
+    """A bare process's OpenCV threads as a one-CPU stage actor's (pipeline/actors.py:opencv_threads_as_omp)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str, records: bool = False) -> float:
     """Items/s of the bare per-item work over the manifest's first `n` items in `workers` processes."""
     import multiprocessing as mp
@@ -159,7 +168,7 @@ def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str, records: 
 
     rows = read_manifest(manifest).slice(0, n).to_pylist()
     chunks = [rows[i::workers] for i in range(workers)]
-    with mp.get_context("fork").Pool(workers) as pool:
+    with mp.get_context("fork").Pool(workers, initializer=_one_thread) as pool:
         pool.map(abs, range(workers))  # the processes are up before the clock starts
         start = time.perf_counter()
         done = sum(pool.starmap(_bare_items, [(c, grasp, records) for c in chunks]))
@@ -170,7 +179,9 @@ def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str, records: 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[200, 2000])
-    ap.add_argument("--frames", type=int, default=48, help="distinct synthesized frames behind the items")
+    ap.add_argument("--frames", type=int, default=160,
+                    help="distinct synthesized frames behind the items (more than a batch's 64: no batch decodes "
+                         "a frame twice)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--grasp", default="none", help="grasp backend (none = detect, ground, segment only)")
     ap.add_argument("--bare-items", type=int, default=4000, help="items the bare measure runs per size (at most)")

@@ -22,7 +22,7 @@ from manifests.io import scan_manifest
 from storage.fs import is_uri
 from storage.keys import KeySet, key_digests
 from storage.objects import ObjectPath, write_whole
-from storage.run_folder import RunFolder, remove_tree
+from storage.run_folder import RunFolder, open_bounded, remove_tree
 
 SCAN_ROWS = 4096  # manifest rows per batch the driver reads
 MAX_PART_ROWS = 4096
@@ -126,5 +126,5 @@ def read_part(batch: dict) -> pa.Table:
 def _read_part_file(path: str) -> pa.Table:
     if not is_uri(path):
         return pq.read_table(path)
-    with ObjectPath(path).open_input() as fh:
+    with open_bounded(ObjectPath(path), "todo part") as fh:  # over MAX_SHARD_BYTES: refused unread
         return pq.read_table(fh)

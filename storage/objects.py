@@ -13,7 +13,8 @@ differs is kept here:
   objects the run's lock holder owns (a staged shard into records/, a bad shard into quarantine/), and a
   key is in one place or the other, or (killed between the two) in both, which the next run resolves.
 - Every whole read is bounded (`read_bytes(limit)`): a lock object or run.json is small, and one that is
-  not is refused, never read into memory.
+  not is refused, never read into memory. A Parquet object (a record shard, a todo part) is read in
+  ranges, and one over storage/run_folder.py's MAX_SHARD_BYTES is refused before any of it is read.
 
 An ObjectPath pickles as its URI; its filesystem is built from the environment (the AWS variables) in
 the process that uses it, so no credential travels with it or is written anywhere.

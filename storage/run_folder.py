@@ -70,6 +70,8 @@ SHARD_GLOB = f"{SHARD_PREFIX}*.parquet"
 KEY_COLUMNS = ("item_id", "task")
 REQUIRED_COLUMNS = ("item_id", "task", "status")
 MAX_RUN_JSON_BYTES = 16 << 20  # run.json read from object storage: 16 MiB at most (a summary, not data)
+MAX_SHARD_BYTES = 1 << 30  # a record shard or todo part read from object storage: 1 GiB at most (one the
+# pipeline writes is a few MB); a bigger one is refused before it is read, like a shard that cannot be read
 
 Location = Path | ObjectPath  # a local file or folder, or one in object storage
 
@@ -274,12 +276,25 @@ def _type_problem(schema: pa.Schema) -> str | None:
     return None
 
 
+def open_bounded(path: ObjectPath, what: str = "Parquet object") -> pa.NativeFile:
+    """A record shard or todo part in object storage, open for ranged reads; one over MAX_SHARD_BYTES is a
+    RunError naming it, its size and the limit, before any of it is read (the size is the one the open
+    learnt, with no second request, and no read goes past it)."""
+    fh = path.open_input()
+    size = fh.size()
+    if size > MAX_SHARD_BYTES:
+        fh.close()
+        raise RunError(f"{what} {path}: {size} bytes, over the limit of {MAX_SHARD_BYTES} bytes "
+                       "(MAX_SHARD_BYTES): refused unread")
+    return fh
+
+
 def _read_shard(path: Location, columns: list[str] | None, required: tuple[str, ...]) -> pa.Table:
     """One shard, its columns in the record schema's types; a RunError naming it when it is unreadable
     (truncated, not Parquet), lacks a required column, or has a column of another type."""
     try:
         if isinstance(path, ObjectPath):  # one open object: its footer, then only the columns asked for
-            with path.open_input() as fh:
+            with open_bounded(path, "record shard") as fh:
                 parquet = pq.ParquetFile(fh)
                 names = parquet.schema_arrow.names
                 table = parquet.read(columns=None if columns is None else [c for c in columns if c in names])

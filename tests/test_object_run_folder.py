@@ -185,3 +185,38 @@ def test_out_in_s3_keeps_the_prompt_store_out_of_it():
         object_out(f"s3://{BUCKET}/run", config)
     with pytest.raises(RunError, match="name a prefix inside the bucket"):
         object_out(f"s3://{BUCKET}", RunConfig())
+
+
+def test_a_shard_object_over_the_bound_is_refused_unread_and_quarantined(out, s3_env, monkeypatch, capsys):
+    staging = open_staging(out)
+    for ids in (["a"], ["b", "c"]):
+        commit_shard(out, staging, write_staged_shard(staging, _records(ids)).name)
+    big = RunFolder(out).records / "shard-big.parquet"
+    staged = write_staged_shard(staging, _records([f"x{i}" for i in range(200)]))
+    big.write_bytes(staged.read_bytes(1 << 20))  # a valid shard: refused for its size alone
+    sizes = {p.name: p.size() for p in RunFolder(out).shard_paths()}
+    limit = max(v for k, v in sizes.items() if k != big.name)
+    assert sizes[big.name] > limit
+    monkeypatch.setattr(run_folder, "MAX_SHARD_BYTES", limit)
+    message = f"record shard {big}: {sizes[big.name]} bytes, over the limit of {limit} bytes"
+    with pytest.raises(RunError, match=message):
+        read_records(out)
+    skipped = read_records(out, skip_bad=True)
+    assert sorted(skipped.column("item_id").to_pylist()) == ["a", "b", "c"]
+    assert f"warning: skipped {message}" in capsys.readouterr().err
+    moved = quarantine_bad_shards(out)
+    assert [m.path for m in moved] == [RunFolder(out).quarantine / "shard-big.parquet"]
+    assert f"over the limit of {limit} bytes" in moved[0].reason and "moved to" in capsys.readouterr().err
+    assert sorted(read_records(out).column("item_id").to_pylist()) == ["a", "b", "c"]
+
+
+def test_a_todo_part_object_over_the_bound_is_refused_unread(out, tmp_path, monkeypatch):
+    _, manifest = make_umd(tmp_path, scenes=2, seed=1)
+    todo = write_todo(ObjectPath(out), manifest, rows=100, done=KeySet(), batch_size=100, workers=1)
+    size = ObjectPath(todo.parts[0]).size()
+    monkeypatch.setattr(run_folder, "MAX_SHARD_BYTES", size - 1)
+    with pytest.raises(RunError, match=f"todo part {todo.parts[0]}: {size} bytes, over the limit of {size - 1}"):
+        read_part({"part": todo.parts})
+    monkeypatch.setattr(run_folder, "MAX_SHARD_BYTES", size)
+    assert read_part({"part": todo.parts}).num_rows == todo.items
+    clear_todo(out)

@@ -170,6 +170,13 @@ def test_label_resume_score_export_with_out_in_s3(uploaded, s3_env, tmp_path):
     coco = run_oval(["export", "coco", out, "-o", str(tmp_path / "c.json"), "--no-progress"])
     assert coco.returncode == 0, coco.stderr[-3000:]
     assert len(json.loads((tmp_path / "c.json").read_text())["annotations"]) == len(records)
+    audit = run_oval(["audit", out, "-o", str(tmp_path / "report"), "--all", "--no-progress"])
+    assert audit.returncode == 0, audit.stderr[-3000:]
+    html = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
+    assert html.count('<article class="rec"') == len(records) and "rgb file not found" not in html
+    masks = run_oval(["export", "masks", out, "-o", str(tmp_path / "masks"), "--no-progress"])
+    assert masks.returncode == 0, masks.stderr[-3000:]
+    assert len(list((tmp_path / "masks").rglob("*.png"))) == len(records)
 
     secret = s3_env["AWS_SECRET_ACCESS_KEY"].encode()
     for key, data in _bucket_bytes(s3_env).items():

@@ -15,7 +15,8 @@ from tools.progress import ProgressOpt
 
 def audit(
     out: Annotated[
-        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                            show_default=False)
     ],
     output: Annotated[
         Path, typer.Option("-o", "--output", help="Report directory to write.", show_default=False)

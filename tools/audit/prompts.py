@@ -10,18 +10,23 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from storage.objects import ObjectPath
+
 STORE_DIR = "prompt-store"  # the pipeline's default: OUT/prompt-store
 STORE_DB = "cache.db"  # a directory is a store when it holds this file (cache/store.py DB_FILE)
 
 
-def store_path(out_dir: Path, run_json: dict[str, Any] | None, explicit: Path | None) -> Path | None:
+def store_path(out_dir: Path | ObjectPath, run_json: dict[str, Any] | None, explicit: Path | None) -> Path | None:
     """The store to read: --store, else OUT/prompt-store, else the store run.json says the run used (its
-    `grounding.store`: the user-level shared store by default), else the run config's store option."""
+    `grounding.store`: the user-level shared store by default), else the run config's store option.
+
+    A run in object storage has no OUT/prompt-store (a store is a database file on one machine's disk:
+    such a run used the user-level store, pipeline/run.py), so only the other places are looked at."""
     if explicit is not None:
         if not (Path(explicit) / STORE_DB).is_file():
             raise ValueError(f"prompt store not found: {explicit} (no {STORE_DB})")
         return Path(explicit)
-    candidates = [Path(out_dir) / STORE_DIR]
+    candidates = [] if isinstance(out_dir, ObjectPath) else [Path(out_dir) / STORE_DIR]
     used = ((run_json or {}).get("grounding") or {}).get("store")
     if isinstance(used, str) and used:
         candidates.append(Path(used))

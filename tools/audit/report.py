@@ -20,7 +20,8 @@ from schemas.status import Status
 from storage.atomic import atomic_write_text
 from storage.datafiles import load_rgb
 from storage.errors import InputError
-from storage.run_folder import load_run_json, read_records
+from storage.objects import ObjectPath
+from storage.run_folder import Location, load_run_json, location, read_records
 from tools.audit import overlay
 from tools.audit.gt import gt_mask, iou
 from tools.audit.order import SORTS, sort_rows
@@ -166,7 +167,7 @@ def _write(image: np.ndarray, img_dir: Path, name: str, label: str) -> View:
 
 
 def build_report(
-    out_dir: Path,
+    out_dir: str | Path,
     report_dir: Path,
     sample: int | None = DEFAULT_SAMPLE,
     statuses: Sequence[str] = (),
@@ -187,7 +188,7 @@ def build_report(
     """
     if sort not in SORTS:
         raise ValueError(f"unknown sort '{sort}'; choose one of: {', '.join(SORTS)}")
-    out_dir, report_dir = Path(out_dir), Path(report_dir)
+    out_dir, report_dir = location(out_dir), Path(report_dir)
     table = read_records(out_dir, skip_bad=True)
     run_json = load_run_json(out_dir)
     scores = quality_scores(table)
@@ -219,16 +220,21 @@ def build_report(
         run_tables(run_json),
         run_json,
         cards,
-        run_id=str(out_dir.resolve()),
+        run_id=_run_name(out_dir),
     )
     for asset in ("report.css", "report.js"):
         shutil.copyfile(ASSETS / asset, report_dir / asset)
     return atomic_write_text(report_dir / "index.html", html)
 
 
+def _run_name(out_dir: Location) -> str:
+    """The run's full name: its absolute path, or its URI."""
+    return str(out_dir) if isinstance(out_dir, ObjectPath) else str(out_dir.resolve())
+
+
 def _header(
     table: pa.Table,
-    out_dir: Path,
+    out_dir: Location,
     run_json: dict | None,
     shown: int,
     statuses: Sequence[str],
@@ -243,7 +249,7 @@ def _header(
         if values
     )
     lines = [
-        f"Run <code>{_h(out_dir.resolve())}</code>: {table.num_rows} records, "
+        f"Run <code>{_h(_run_name(out_dir))}</code>: {table.num_rows} records, "
         f"{len(set(table.column('item_id').to_pylist()))} items.",
         f"Showing {shown} of {n_match} records"
         + (f" matching {_h(filters)}" if filters else "")

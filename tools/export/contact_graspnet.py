@@ -79,7 +79,7 @@ def cgn_layout(arrays: dict[str, np.ndarray], segment_id: int) -> dict[str, np.n
 
 
 def export_contact_graspnet(
-    out_dir: Path,
+    out_dir: str | Path,
     dest: Path,
     gripper_depth: float = FRANKA_GRIPPER_DEPTH,
     layout: Layout | str = Layout.PLAIN,
@@ -119,7 +119,8 @@ def export_contact_graspnet(
 
 def contact_graspnet(
     out: Annotated[
-        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                            show_default=False)
     ],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     gripper_depth: Annotated[

@@ -49,9 +49,9 @@ def friction_score(min_friction: np.ndarray) -> np.ndarray:
     return np.where(idx < len(MU_GRID), 1.1 - MU_GRID[np.minimum(idx, len(MU_GRID) - 1)], 0.0)
 
 
-def grasp_records(out_dir: Path) -> list[dict[str, Any]]:
+def grasp_records(out_dir: str | Path) -> list[dict[str, Any]]:
     """Records that carry grasps, sorted by (item_id, task); duplicates of a key are an error."""
-    rows = read_records(Path(out_dir), COLUMNS, skip_bad=True).to_pylist()
+    rows = read_records(out_dir, COLUMNS, skip_bad=True).to_pylist()
     rows = sorted((r for r in rows if r["grasps"]), key=lambda r: (r["item_id"], r["task"]))
     for a, b in zip(rows, rows[1:], strict=False):
         if (a["item_id"], a["task"]) == (b["item_id"], b["task"]):
@@ -88,7 +88,7 @@ def write_index(dest: Path, entries: list[dict[str, Any]]) -> None:
 
 
 def export_graspnet(
-    out_dir: Path, dest: Path, score: ScoreMode | str = "score", progress: bool = False
+    out_dir: str | Path, dest: Path, score: ScoreMode | str = "score", progress: bool = False
 ) -> dict[str, Any]:
     """Write the GraspNet arrays of the run in `out_dir` under `dest`; returns a summary."""
     rows = grasp_records(out_dir)
@@ -121,7 +121,8 @@ def export_graspnet(
 
 def graspnet(
     out: Annotated[
-        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                            show_default=False)
     ],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     score: Annotated[

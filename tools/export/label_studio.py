@@ -6,7 +6,8 @@ converter code); the box a `rectanglelabels` result in percent of the image. The
 item, task, object, part, the LLM's reasons, status and the quality score and flags (when the run has
 them). Images are served by Label Studio's local-files storage: URLs `/data/local-files/?d=<path
 relative to the document root>`; see docs/review.md for LOCAL_FILES_SERVING_ENABLED and
-LOCAL_FILES_DOCUMENT_ROOT.
+LOCAL_FILES_DOCUMENT_ROOT. An image in object storage keeps its URI (`s3://bucket/key`), which Label
+Studio resolves through an S3 storage added to the project.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from schemas.record import RECORD_SCHEMA
 from schemas.rle import decode_mask
 from storage.atomic import atomic_write_text
 from storage.errors import InputError, RunError
+from storage.fs import is_uri
 from storage.run_folder import read_records
 from tools.export.label_studio_brush import encode
 from tools.progress import ProgressOpt
@@ -76,6 +78,8 @@ def _quality(table: pa.Table) -> tuple[list[float | None], list[list[str]]]:
 
 
 def _image_url(rgb_path: str, root: Path) -> str:
+    if is_uri(rgb_path):  # an image in object storage: Label Studio signs it through the project's S3 storage
+        return rgb_path
     path = Path(rgb_path).resolve()
     try:
         rel = path.relative_to(root)
@@ -182,7 +186,7 @@ def select_rows(
 
 
 def export_label_studio(
-    out_dir: Path,
+    out_dir: str | Path,
     dest: Path,
     statuses: list[str] = (),  # type: ignore[assignment]
     tasks: list[str] = (),  # type: ignore[assignment]
@@ -200,7 +204,7 @@ def export_label_studio(
     paths = [r["rgb_path"] for r in rows if r.get("rgb_path")]
     if len(paths) != len(rows):
         raise InputError("some selected records have no rgb_path: Label Studio needs an image per task")
-    folders = [str(Path(p).resolve().parent) for p in paths] or ["/"]
+    folders = [str(Path(p).resolve().parent) for p in paths if not is_uri(p)] or ["/"]
     root = (document_root or Path(os.path.commonpath(folders))).resolve()
     out = [
         task_of(r, scores[i], flags[i], root)
@@ -217,7 +221,10 @@ def export_label_studio(
 
 
 def label_studio(
-    out: Annotated[Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)],
+    out: Annotated[
+        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                            show_default=False)
+    ],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     status: Annotated[
         list[str] | None, typer.Option("--status", "-s", help="Only records with this status (repeatable).")

@@ -47,10 +47,10 @@ def _planned(rows: list[dict[str, Any]]) -> list[tuple[dict[str, Any], str]]:
 
 
 def export_masks(
-    out_dir: Path, dest: Path, splits: list[str] | None = None, progress: bool = False
+    out_dir: str | Path, dest: Path, splits: list[str] | None = None, progress: bool = False
 ) -> dict[str, Any]:
     """Write the PNG of every record with a mask under `dest`; returns a summary."""
-    rows = read_records(Path(out_dir), COLUMNS).to_pylist()
+    rows = read_records(out_dir, COLUMNS).to_pylist()
     if splits:
         rows = [r for r in rows if r["split"] in set(splits)]
     with_mask = sorted((r for r in rows if r["mask"] is not None), key=lambda r: (r["item_id"], r["task"]))
@@ -70,7 +70,8 @@ def export_masks(
 
 def masks(
     out: Annotated[
-        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                            show_default=False)
     ],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     split: Annotated[

@@ -44,7 +44,7 @@ DEFAULT_FINGER_WIDTH = 0.01  # m, the planner's default
 OWN_FILES = ("index.jsonl",)
 
 
-def finger_width_of(out_dir: Path, override: float | None) -> float:
+def finger_width_of(out_dir: str | Path, override: float | None) -> float:
     """The run's `[grasp] finger_width` (m), unless overridden; the planner's default when run.json lacks it."""
     if override is not None:
         value = override
@@ -75,8 +75,8 @@ def rectangle(cx: float, cy: float, angle: float, length: float, jaw: float) -> 
     return np.stack([p0, p1, p1 + jaw * nx, p0 + jaw * nx])
 
 
-def _items(out_dir: Path, tasks: list[str] | None) -> dict[str, list[dict[str, Any]]]:
-    rows = read_records(Path(out_dir), COLUMNS).to_pylist()
+def _items(out_dir: str | Path, tasks: list[str] | None) -> dict[str, list[dict[str, Any]]]:
+    rows = read_records(out_dir, COLUMNS).to_pylist()
     items: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for r in sorted(rows, key=lambda r: (r["item_id"], r["task"])):
         if r["grasps"] and (not tasks or r["task"] in set(tasks)):
@@ -119,14 +119,14 @@ def _encode(ext: str, img: np.ndarray, where: str) -> bytes:
 
 
 def export_cornell(
-    out_dir: Path,
+    out_dir: str | Path,
     dest: Path,
     tasks: list[str] | None = None,
     finger_width: float | None = None,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Write the run's grasps in the Cornell layout under `dest`; returns a summary."""
-    fw = finger_width_of(Path(out_dir), finger_width)
+    fw = finger_width_of(out_dir, finger_width)
     items = _items(out_dir, tasks)
     planned = []
     for n, item_id in enumerate(items, start=100):
@@ -165,7 +165,7 @@ def _square(img: np.ndarray, size: int, interp: int) -> tuple[np.ndarray, float]
 
 
 def export_jacquard(
-    out_dir: Path,
+    out_dir: str | Path,
     dest: Path,
     tasks: list[str] | None = None,
     finger_width: float | None = None,
@@ -175,7 +175,7 @@ def export_jacquard(
     """Write the run's grasps in the Jacquard layout under `dest`; returns a summary."""
     if size < 0 or size > 8192:
         raise RunError(f"--size must be 0 (keep) or 1 .. 8192, got {size}")
-    fw = finger_width_of(Path(out_dir), finger_width)
+    fw = finger_width_of(out_dir, finger_width)
     items = _items(out_dir, tasks)
     planned = []
     for item_id, recs in items.items():
@@ -210,7 +210,8 @@ def export_jacquard(
     return {"images": len(entries), "rectangles": n_rect}
 
 
-OutArg = Annotated[Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)]
+OutArg = Annotated[str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                                      show_default=False)]
 OutputOpt = Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)]
 TaskOpt = Annotated[list[str] | None, typer.Option("--task", help="Only records of this task (repeatable).")]
 FingerOpt = Annotated[

@@ -1,7 +1,8 @@
 """Part masks of a run as an Ultralytics YOLO segmentation dataset.
 
     DIR/dataset.yaml                 path, train / val / test, names {class index: name}
-    DIR/images/<split>/<name>.<ext>  the item's RGB (a symlink to the original, or a copy with --copy-images)
+    DIR/images/<split>/<name>.<ext>  the item's RGB (a symlink to the original, or a copy with --copy-images;
+                                     always a copy of an image in object storage)
     DIR/labels/<split>/<name>.txt    one line per polygon: `class x1 y1 x2 y2 ...`, normalised to [0, 1]
     DIR/index.jsonl                  item_id, split, image, label, tasks
 
@@ -32,7 +33,8 @@ from tqdm import tqdm
 from schemas.rle import decode_mask
 from schemas.vocab import AGD20K_SEEN, UMD_AFFORDANCES
 from storage.atomic import atomic_folder, atomic_write_text
-from storage.errors import RunError
+from storage.errors import InputError, RunError
+from storage.fs import is_uri, read_bytes, suffix
 from storage.paths import bounded, check_plan, safe_component
 from storage.run_folder import read_records
 from tools.export.coco import CategoryMode, category_ids
@@ -91,14 +93,14 @@ def _yaml(dest: Path, splits: list[str], names: list[str]) -> str:
 
 
 def export_yolo_seg(
-    out_dir: Path,
+    out_dir: str | Path,
     dest: Path,
     categories_file: Path | None = None,
     copy_images: bool = False,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Write the YOLO segmentation dataset of the run in `out_dir` to `dest`; returns a summary."""
-    rows = [r for r in read_records(Path(out_dir), COLUMNS).to_pylist() if r["mask"] is not None]
+    rows = [r for r in read_records(out_dir, COLUMNS).to_pylist() if r["mask"] is not None]
     names, how = class_names({r["task"] for r in rows}, {r["source"] for r in rows}, categories_file)
     index_of = {n: i for i, n in enumerate(names)}
     items: dict[str, list[dict[str, Any]]] = defaultdict(list)
@@ -113,7 +115,7 @@ def export_yolo_seg(
         rgb = recs[0]["rgb_path"]
         if not rgb:
             raise RunError(f"item {item_id}: no rgb_path")
-        ext = Path(rgb).suffix.lower()
+        ext = suffix(rgb)
         if ext not in IMAGE_SUFFIXES:
             raise RunError(f"item {item_id}: {rgb} is not an image type Ultralytics reads ({ext or 'no suffix'})")
         name = image_name(item_id)
@@ -132,7 +134,12 @@ def export_yolo_seg(
             atomic_write_text(tmp / label_rel, "".join(line + "\n" for line in lines))
             target = tmp / img_rel
             target.parent.mkdir(parents=True, exist_ok=True)
-            if copy_images:
+            if is_uri(rgb):  # a link cannot point into a bucket: the image is copied (bounded, storage/fs.py)
+                try:
+                    target.write_bytes(read_bytes(rgb))
+                except (InputError, OSError) as exc:
+                    raise RunError(f"item {item_id}: cannot copy {rgb}: {exc}") from exc
+            elif copy_images:
                 try:
                     shutil.copyfile(rgb, target)
                 except OSError as exc:
@@ -150,7 +157,8 @@ def export_yolo_seg(
 
 def yolo_seg(
     out: Annotated[
-        Path, typer.Argument(help="The run directory (the -o of `oval label`).", show_default=False)
+        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                            show_default=False)
     ],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     categories_file: Annotated[
@@ -160,7 +168,8 @@ def yolo_seg(
         ),
     ] = None,
     copy_images: Annotated[
-        bool, typer.Option("--copy-images", help="Copy the images instead of linking to them.")
+        bool, typer.Option("--copy-images", help="Copy the images instead of linking to them (images in object "
+                           "storage are always copied).")
     ] = False,
     progress: ProgressOpt = True,
 ) -> None:

@@ -338,9 +338,9 @@ def read_records(
     `columns` restricts what is read (a column a shard lacks comes back as nulls); a shard lacking one of
     `required` (among those asked for) is an error naming it. With `must_exist` (readers of a finished run)
     a missing folder or one without shards is a RunError; without it (a run starting or resuming) the
-    answer is an empty table. A shard that cannot be read (truncated, garbage, a column of another type)
-    is a RunError naming it, or with `skip_bad` is left out and passed to `on_skip` (default: a warning
-    line on stderr naming it).
+    answer is an empty table. A shard that cannot be read (truncated, garbage, a column of another type;
+    in object storage, one over MAX_SHARD_BYTES) is a RunError naming it, or with `skip_bad` is left out
+    and passed to `on_skip` (default: a warning line on stderr naming it).
     """
     folder = RunFolder(out)
     if must_exist:

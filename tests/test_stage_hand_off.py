@@ -211,3 +211,21 @@ def test_plain_copy_is_a_deep_copy():
     got["t"][1].append(3)
     got["arr"][0] = 9
     assert row["a"][1]["b"] == [2.0, "x", None] and row["t"][1] == [2] and arr[0] == 0
+
+
+def test_an_actor_sizes_opencvs_threads_to_its_cpus(monkeypatch):
+    import cv2
+
+    from pipeline.actors import opencv_threads_as_omp
+
+    before = cv2.getNumThreads()
+    try:
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")  # what Ray gives a one-CPU worker
+        opencv_threads_as_omp()
+        assert cv2.getNumThreads() == 1
+        cv2.setNumThreads(3)
+        monkeypatch.setenv("OMP_NUM_THREADS", "lots")  # not a count: OpenCV's own choice stays
+        opencv_threads_as_omp()
+        assert cv2.getNumThreads() == 3
+    finally:
+        cv2.setNumThreads(before)

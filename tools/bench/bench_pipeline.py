@@ -153,9 +153,17 @@ def _bare_items(rows: list[dict], grasp: str, records: bool = False) -> int:
     return len(rows)
 
 
-def _one_thread() -> None:
-    """A bare process's OpenCV threads as a one-CPU stage actor's (pipeline/actors.py:opencv_threads_as_omp)."""
+def _bare_process() -> None:
+    """A bare process, before the clock: the modules of the work imported, and OpenCV's threads as a one-CPU
+    stage actor's (pipeline/actors.py:opencv_threads_as_omp). Spawned, not forked: a fork of this process,
+    whose OpenCV pool has run (the synthesized frames), would hang setting it."""
     import cv2
+
+    import schemas.rle  # noqa: F401
+    import stages.grasp.base  # noqa: F401
+    import stages.quality.score  # noqa: F401
+    import stages.segment.base  # noqa: F401
+    import storage.datafiles  # noqa: F401
 
     cv2.setNumThreads(1)
 
@@ -168,7 +176,7 @@ def bare_items_per_s(manifest: Path, n: int, workers: int, grasp: str, records: 
 
     rows = read_manifest(manifest).slice(0, n).to_pylist()
     chunks = [rows[i::workers] for i in range(workers)]
-    with mp.get_context("fork").Pool(workers, initializer=_one_thread) as pool:
+    with mp.get_context("spawn").Pool(workers, initializer=_bare_process) as pool:
         pool.map(abs, range(workers))  # the processes are up before the clock starts
         start = time.perf_counter()
         done = sum(pool.starmap(_bare_items, [(c, grasp, records) for c in chunks]))

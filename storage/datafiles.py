@@ -4,8 +4,9 @@ Hostile or careless files are bounded before anything is decoded: every image's 
 from its header and refused over the pixel limit (`[run] max_image_pixels`, default 40 MP), so a
 20000x20000 PNG of a few hundred KB never becomes a 1.2 GB array. The limit is a setting of this module
 (`set_max_image_pixels`), explicit and per process: every stage worker sets it from the run config when
-it builds its stage (`pipeline.build.build_stage`), and the detect stage, through which every item
-enters a run, checks each item's rgb, depth and label headers with it before decoding any of them.
+it builds its stage (`pipeline.build.build_stage`). Every decode checks its file's header first, from
+the bytes it then decodes; the detect stage, through which every item enters a run, decodes the rgb and
+checks the depth header and the label against its size.
 Tools (score, audit) read under the default.
 
 Depth is a 16-bit single-channel PNG in millimetres or a 32-bit float single-channel TIFF in metres;

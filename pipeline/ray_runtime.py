@@ -6,6 +6,7 @@ import os
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 # Ray Data hands each stage actor its context and transformer through the object store, and Ray 2.61's
 # driver logs one error line per run for an actor so created that may restart ("... has constructor
@@ -87,3 +88,10 @@ def quiet_ray_data() -> None:
     ctx = ray.data.DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
+
+
+def run_in_worker(fn: Any, *args: Any, num_cpus: float = 1) -> Any:
+    """`fn(*args)` in a task on the connected Ray (for benchmarks that compare a worker with a plain process)."""
+    import ray
+
+    return ray.get(ray.remote(num_cpus=num_cpus)(fn).remote(*args))

@@ -64,15 +64,13 @@ def main() -> None:
     spec = f"{args.backend}:{build_in_subprocess(args.backend, work / 'models')}"
     results = timed_passes(spec, args.backend, rows, args.threads, "plain, before Ray")
 
-    from pipeline.ray_runtime import connect
+    from pipeline.ray_runtime import connect, run_in_worker
 
     os.environ["RAY_worker_niceness"] = "0"  # Ray starts workers at nice 15; this process runs at 0
     connect("", os.cpu_count())
-    import ray
-
-    task = ray.remote(num_cpus=args.threads)(timed_passes)
     for _ in range(args.rounds):  # interleaved: the machine's load drifts under both
-        results += ray.get(task.remote(spec, args.backend, rows, args.threads, "Ray task"))
+        results += run_in_worker(timed_passes, spec, args.backend, rows, args.threads, "Ray task",
+                                 num_cpus=args.threads)
         results += timed_passes(spec, args.backend, rows, args.threads, "plain, Ray running beside")
     print(f"{'where':28s} {'pass':5s} {'wall s':>7s} {'CPU s':>7s} {'forward s':>9s}")
     for r in results:

@@ -186,10 +186,26 @@ def open_staging(out: str | Path) -> Location:
     if folder.staging.is_symlink() or folder.staging.is_file():
         folder.staging.unlink()  # a link is removed, never followed
     elif folder.staging.exists():
-        shutil.rmtree(folder.staging)  # links inside are removed as links
+        _remove_run_folders(folder.staging)
     staging = folder.staging / uuid.uuid4().hex
     staging.mkdir(parents=True)
     return staging
+
+
+def _remove_run_folders(root: Path) -> None:
+    """Delete every run's folder in the staging root, even while a dead run's late worker still writes
+    into its own: each folder is first renamed (atomic), so the worker's next file, opened by its old path,
+    fails instead of landing in a folder being deleted, and the renamed folder is deleted alone."""
+    for child in list(root.iterdir()):
+        if child.is_symlink() or not child.is_dir():
+            child.unlink(missing_ok=True)  # a link is removed, never followed
+            continue
+        doomed = root / f".removing-{uuid.uuid4().hex}"
+        try:
+            os.rename(child, doomed)
+        except FileNotFoundError:
+            continue
+        shutil.rmtree(doomed)  # links inside are removed as links
 
 
 def close_staging(staging: str | Path) -> None:
@@ -201,8 +217,12 @@ def close_staging(staging: str | Path) -> None:
         return
     if root.is_symlink():
         root.unlink()
-    else:
-        shutil.rmtree(root, ignore_errors=True)
+    elif root.is_dir():
+        _remove_run_folders(root)
+        try:
+            root.rmdir()
+        except OSError:
+            pass  # workers write only into their own run's folder, never the root: not expected
 
 
 def write_staged_shard(staging: str | Path, table: pa.Table) -> Location:

@@ -94,3 +94,39 @@ def test_a_run_ends_by_removing_every_staging_folder(tmp_path):
     (dead / "shard-late.parquet").write_bytes(b"late")
     close_staging(ours)
     assert not RunFolder(tmp_path).staging.exists()
+
+
+@pytest.mark.parametrize("end", ["open", "close"])
+def test_staging_is_cleared_while_a_late_worker_keeps_writing(tmp_path, end):
+    """The race the kill test met: a dead run's worker writing shard after shard into its folder while the
+    next run deletes it. Deleting never fails on a file that appeared meanwhile, and no write lands after."""
+    import threading
+
+    dead = open_staging(tmp_path)
+    stop, wrote, refused = threading.Event(), [], []
+
+    def late_worker():
+        i = 0
+        while not stop.is_set():
+            try:
+                wrote.append(write_staged_shard(dead, _records([f"late-{i}"])))
+            except OSError:
+                refused.append(i)
+            i += 1
+
+    worker = threading.Thread(target=late_worker)
+    worker.start()
+    try:
+        while len(wrote) < 3:
+            pass  # the worker is writing
+        for _ in range(20):
+            if end == "open":
+                open_staging(tmp_path)  # the next run's start: every other folder goes
+            else:
+                close_staging(open_staging(tmp_path))  # and a run's end
+    finally:
+        stop.set()
+        worker.join()
+    assert refused  # the worker's writes failed once its folder was gone
+    assert not dead.exists() and not any(p.exists() for p in wrote)
+    assert read_records(tmp_path, must_exist=False).num_rows == 0

@@ -184,3 +184,16 @@ def test_audit_of_a_run_in_s3_shows_prompts_from_store(s3_env, tmp_path):
     keys = sum(len(r["prompt_keys"]) for r in rows)
     assert len(_articles(html)) == len(rows)
     assert f"{keys} of {keys} keys found" in html
+
+
+def test_coco_of_images_in_object_storage_names_them_below_their_uri_root(run, tmp_path):
+    local, uri, rows = run
+    data = json.loads(_export(["export", "coco", uri, "--no-progress"], tmp_path / "c.json")[""])
+    assert data["info"]["image_root"] == f"s3://{BUCKET}/data"  # the URI as it is, its "//" kept
+    assert sorted(i["file_name"] for i in data["images"]) == sorted(f"{i}_rgb.jpg" for i in ITEMS)
+    given = json.loads(_export(["export", "coco", uri, "--image-root", f"s3://{BUCKET}", "--no-progress"],
+                               tmp_path / "c.json")[""])
+    assert sorted(i["file_name"] for i in given["images"]) == sorted(f"data/{i}_rgb.jpg" for i in ITEMS)
+    res = CliRunner().invoke(app, ["export", "coco", uri, "--image-root", "s3://other-bucket/data",
+                                   "--no-progress", "-o", str(tmp_path / "bad.json")])
+    assert res.exit_code != 0 and "is not under --image-root s3://other-bucket/data" in res.output

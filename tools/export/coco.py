@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
+import posixpath
 from collections import Counter
 from enum import StrEnum
 from pathlib import Path
@@ -27,6 +28,7 @@ from tqdm import tqdm
 from schemas.vocab import AGD20K_SEEN, UMD_AFFORDANCE_IDS
 from storage.atomic import atomic_write_text
 from storage.errors import RunError
+from storage.fs import is_uri
 from storage.run_folder import read_records
 from tools.progress import ProgressOpt
 
@@ -98,9 +100,14 @@ def _xywh(box: list[float] | None) -> list[float] | None:
     return [x0, y0, x1 - x0, y1 - y0]
 
 
-def _file_name(rgb_path: str, image_root: Path | None, where: str) -> str:
+def _file_name(rgb_path: str, image_root: Path | str | None, where: str) -> str:
     if image_root is None:
         return rgb_path
+    if is_uri(rgb_path):  # an image in object storage: its key below the root, by name (no local resolving)
+        root = str(image_root).rstrip("/") + "/"
+        if not rgb_path.startswith(root):
+            raise ValueError(f"{where}: image {rgb_path} is not under --image-root {image_root}")
+        return rgb_path[len(root):]
     rel = os.path.relpath(Path(rgb_path).resolve(), Path(image_root).resolve())
     if rel == ".." or rel.startswith("../"):
         raise ValueError(f"{where}: image {rgb_path} is not under --image-root {image_root}")
@@ -114,24 +121,43 @@ def _root_from_id(rgb_path: str, item_id: str, task: str) -> str | None:
     `_rgb` of the file name), so the root is what precedes the id in the path, when the id is found there.
     """
     stem = item_id[: -len(task) - 1] if item_id.endswith(":" + task) else item_id
-    path = Path(rgb_path).as_posix()
-    no_ext = path[: -len(Path(path).suffix)] if Path(path).suffix else path
+    path = rgb_path if is_uri(rgb_path) else Path(rgb_path).as_posix()  # a URI keeps its "//"
+    no_ext = posixpath.splitext(path)[0]
     at = no_ext.rfind("/" + stem)
     if at < 0 or "/" in no_ext[at + 1 + len(stem) :]:
         return None
     return no_ext[:at] or "/"
 
 
-def manifest_root(rows: list[dict[str, Any]]) -> Path | None:
+def manifest_root(rows: list[dict[str, Any]]) -> Path | str | None:
     """The manifest's root: the dataset root every record's item id was made from, when they all agree
-    (manifests built by `oval manifest umd|agd20k|folder`); else the deepest folder holding every image."""
+    (manifests built by `oval manifest umd|agd20k|folder`); else the deepest folder holding every image.
+    For images in object storage, a URI prefix (str)."""
     paths = [r for r in rows if r["rgb_path"]]
     if not paths:
         return None
     roots = {_root_from_id(r["rgb_path"], r["item_id"], r["task"]) for r in paths}
+    uris = [is_uri(r["rgb_path"]) for r in paths]
+    if any(uris):
+        if not all(uris):
+            return None  # local and object-storage images: file_name stays each image's own path
+        if len(roots) == 1 and None not in roots:
+            return roots.pop()
+        return _common_prefix([posixpath.dirname(r["rgb_path"]) for r in paths])
     if len(roots) == 1 and None not in roots:
         return Path(roots.pop())
     return Path(os.path.commonpath([str(Path(r["rgb_path"]).parent) for r in paths]))
+
+
+def _common_prefix(folders: list[str]) -> str | None:
+    """The deepest URI folder (scheme://bucket/...) that holds every one of these; None across buckets."""
+    split = [f.split("/") for f in folders]  # "s3:", "", bucket, key parts...
+    common = []
+    for parts in zip(*split, strict=False):
+        if len(set(parts)) != 1:
+            break
+        common.append(parts[0])
+    return "/".join(common) if len(common) >= 3 else None
 
 
 def load_categories_file(path: Path) -> dict[str, int]:
@@ -213,7 +239,7 @@ def coco_dataset(
     table: pa.Table,
     categories: CategoryMode | str = CategoryMode.TASK,
     progress: bool = False,
-    image_root: Path | None = None,
+    image_root: Path | str | None = None,
     *,
     absolute_paths: bool = False,
     categories_file: Path | None = None,
@@ -316,7 +342,7 @@ def export_coco(
     out_path: Path,
     categories: CategoryMode | str = "task",
     progress: bool = False,
-    image_root: Path | None = None,
+    image_root: Path | str | None = None,
     **options: Any,
 ) -> dict:
     """Write the COCO json of the run in `out_dir` (a path or a URI) to `out_path`; returns the dataset dict.
@@ -340,10 +366,10 @@ def coco(
         typer.Option("--categories", "-c", help="Category per instance: the task or the part name."),
     ] = CategoryMode.TASK,
     image_root: Annotated[
-        Path | None,
+        str | None,
         typer.Option(
             "--image-root",
-            help="Write file_name relative to this folder (default: the manifest's root).",
+            help="Write file_name relative to this folder or s3:// prefix (default: the manifest's root).",
             show_default=False,
         ),
     ] = None,
@@ -387,8 +413,9 @@ def coco(
         oval export coco runs/umd -o test.json --split test --status ok
     """
     try:
+        root = None if image_root is None else image_root if is_uri(image_root) else Path(image_root)
         data = export_coco(
-            out, output, categories, progress, image_root,
+            out, output, categories, progress, root,
             absolute_paths=absolute_paths, categories_file=categories_file, splits=split, statuses=status,
         )
     except (RunError, ValueError) as exc:

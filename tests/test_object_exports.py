@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from schemas.record import new_record, records_table
 from schemas.rle import encode_mask
-from tests.helpers.s3_server import admin_fs, moto_s3
+from tests.helpers.s3_server import admin_fs, moto_s3_env
 from tools.cli import app
 
 pytest.importorskip("moto.server")
@@ -32,10 +32,7 @@ ITEMS = ["tools/mug_01/mug_01_00000001", "tools/knife_02/knife_02_00000003", "to
 
 @pytest.fixture(scope="module")
 def s3_env():
-    with moto_s3() as env, pytest.MonkeyPatch.context() as mp:
-        for k, v in env.items():
-            mp.setenv(k, v)
-        admin_fs(env).create_dir(BUCKET)
+    with moto_s3_env(BUCKET) as env:
         yield env
 
 

@@ -32,7 +32,7 @@ from storage.run_folder import (
     write_staged_shard,
     written_key_set,
 )
-from tests.helpers.s3_server import admin_fs, all_objects, moto_s3
+from tests.helpers.s3_server import admin_fs, all_objects, moto_s3_env
 from tests.helpers.umd_data import make_umd
 
 pytest.importorskip("moto.server")
@@ -43,10 +43,7 @@ BUCKET = "oval-runs"
 
 @pytest.fixture(scope="module")
 def s3_env():
-    with moto_s3() as env, pytest.MonkeyPatch.context() as mp:
-        for k, v in env.items():
-            mp.setenv(k, v)
-        admin_fs(env).create_dir(BUCKET)
+    with moto_s3_env(BUCKET) as env:
         yield env
 
 

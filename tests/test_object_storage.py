@@ -26,7 +26,7 @@ from storage.fs import read_bytes, resolve
 from storage.object_lock import MAX_LOCK_BYTES
 from storage.objects import ObjectPath
 from storage.run_folder import RunFolder, drop_records, load_run_json, read_records
-from tests.helpers.s3_server import admin_fs, all_objects, moto_s3
+from tests.helpers.s3_server import admin_fs, all_objects, moto_s3_env
 from tests.helpers.umd_data import OVAL, ROOT, gt_mask, make_umd, run_oval
 
 pytest.importorskip("moto.server")
@@ -40,9 +40,7 @@ BUCKET = "oval-data"
 @pytest.fixture(scope="module")
 def s3_env():
     """The server, and the AWS variables that point at it (a random secret, to grep for)."""
-    with moto_s3() as env, pytest.MonkeyPatch.context() as mp:
-        for k, v in env.items():
-            mp.setenv(k, v)
+    with moto_s3_env() as env:
         yield env
 
 

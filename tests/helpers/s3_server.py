@@ -32,6 +32,20 @@ def moto_s3() -> Iterator[dict[str, str]]:
         server.stop()
 
 
+@contextmanager
+def moto_s3_env(*buckets: str) -> Iterator[dict[str, str]]:
+    """Start the server, set its AWS variables in this process's environment (undone after) and make the
+    buckets; yield the variables."""
+    import pytest
+
+    with moto_s3() as env, pytest.MonkeyPatch.context() as mp:
+        for key, value in env.items():
+            mp.setenv(key, value)
+        for bucket in buckets:
+            admin_fs(env).create_dir(bucket)
+        yield env
+
+
 def admin_fs(env: dict[str, str]) -> pafs.S3FileSystem:
     """A filesystem on the server that may create buckets (the tests' own, not the code's)."""
     return pafs.S3FileSystem(endpoint_override=env["AWS_ENDPOINT_URL_S3"].removeprefix("http://"), scheme="http",

@@ -174,10 +174,6 @@ def image_header(p: Path | str, what: str, limit: int | None = None, data: bytes
     return w, h, mode
 
 
-def _exists(path: str | None, what: str) -> Path | str:
-    return _located_once(path, what)[0]
-
-
 def _decode_bytes(data: bytes, flags: int) -> np.ndarray | None:
     buf = np.frombuffer(data, dtype=np.uint8)
     return cv2.imdecode(buf, flags) if buf.size else None
@@ -284,16 +280,10 @@ def _decode_label(p: Path | str) -> np.ndarray:
 def check_depth(path: str | None, shape: tuple[int, int]) -> None:
     """Cheap check of a depth file from its header (no decode): it exists, opens, is within the pixel
     limit, is 16-bit (PNG, mm) or float (TIFF, m) single-channel, and has the rgb's size."""
-    p = _exists(path, "depth")
+    p = _located_once(path, "depth")[0]  # exists, is a file
     w, h, mode = image_header(p, "depth")
     if mode not in (*_DEPTH_MM_MODES, *_DEPTH_M_MODES) and mode not in ("L", "P", "1"):
         raise InputError(f"depth file is not a single-channel image: {path}")
     _check_depth_mode(p, mode)
     if (h, w) != tuple(shape):
         raise InputError(f"depth {path} is {w}x{h}, the rgb is {shape[1]}x{shape[0]}")
-
-
-def check_image(path: str | None, what: str, limit: int | None = None) -> tuple[int, int]:
-    """(height, width) of an image file from its header, refusing one over the pixel limit (no decode)."""
-    w, h, _ = image_header(_exists(path, what), what, limit)
-    return h, w

@@ -1,4 +1,5 @@
-"""Progress bars of the command line: tqdm on stderr (stdout stays the command's output), off with --no-progress.
+"""Progress bars of the command line: tqdm on stderr (stdout stays the command's output), off with --no-progress;
+and the run-folder argument the commands that read a finished run share.
 
 Imports nothing from the project, so every tool may use it.
 """
@@ -12,6 +13,8 @@ import typer
 from tqdm import tqdm
 
 ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar (on stderr).")]
+RunDirArg = Annotated[str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
+                                          show_default=False)]
 
 
 def progress_bar(

@@ -17,8 +17,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from schemas.rle import mask_bounds
-from stages.segment.base import mask_iou
+from schemas.rle import mask_bounds, pixel_bounds
+from stages.segment.base import box_pixels, mask_iou
 
 FLAGS = ("no_mask", "whole_object", "tiny_part", "fragmented", "off_object", "low_detection", "low_mask_score",
          "reprompted", "no_grasp", "cross_disagree")
@@ -85,10 +85,11 @@ def _window(masks: list[np.ndarray]) -> tuple[slice, slice]:
     union = masks[0]
     for m in masks[1:]:
         union = union | m
-    rows, cols = np.flatnonzero(union.any(axis=1)), np.flatnonzero(union.any(axis=0))
-    if not len(rows):
+    bounds = pixel_bounds(union)
+    if bounds is None:
         return slice(0, 0), slice(0, 0)
-    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+    x0, y0, x1, y1 = bounds
+    return slice(y0, y1), slice(x0, x1)
 
 
 def rle_window(rles: list[dict[str, Any]]) -> tuple[slice, slice]:
@@ -104,9 +105,7 @@ def rle_window(rles: list[dict[str, Any]]) -> tuple[slice, slice]:
 
 def box_area(shape: tuple[int, int], box: tuple[float, float, float, float]) -> int:
     """The pixels of `box_mask(shape, box)`, without drawing it."""
-    h, w = shape
-    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
-    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    x0, y0, x1, y1 = box_pixels(shape, box)
     return max(0, x1 - x0) * max(0, y1 - y0)
 
 

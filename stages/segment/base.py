@@ -56,11 +56,17 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     return np.count_nonzero(np.logical_and(a, b)) / union if union else 0.0
 
 
+def box_pixels(shape: tuple[int, ...], box: tuple[float, float, float, float]) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the box rounded out to whole pixels and clipped to an HxW image (x1 <= x0 or
+    y1 <= y0 when nothing of it is inside)."""
+    h, w = shape[:2]
+    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    return x0, y0, min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+
+
 def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
     """Zero the mask outside the (rounded-out) box."""
-    h, w = mask.shape
-    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
-    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    x0, y0, x1, y1 = box_pixels(mask.shape, box)
     out = np.zeros_like(mask, dtype=bool)
     out[y0:y1, x0:x1] = mask[y0:y1, x0:x1]
     return out
@@ -69,9 +75,7 @@ def clip_to_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.
 def cleared_outside(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
     """`clip_to_box` in place, for a bool mask the caller has just made (e.g. `label == id`): no second
     image-sized array (each new one costs page faults, several times the zeroing itself)."""
-    h, w = mask.shape
-    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
-    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    x0, y0, x1, y1 = box_pixels(mask.shape, box)
     if x0 >= x1 or y0 >= y1:
         mask[...] = False
         return mask
@@ -86,9 +90,7 @@ def within_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.n
     """`clip_to_box(mask, box)`, except that a bool mask with no pixel outside the box (a segmenter that
     clips its own masks) is returned as it is, not copied."""
     if mask.dtype == np.bool_ and mask.ndim == 2:
-        h, w = mask.shape
-        x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
-        x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+        x0, y0, x1, y1 = box_pixels(mask.shape, box)
         if np.count_nonzero(mask) == np.count_nonzero(mask[y0:y1, x0:x1]):
             return mask
     return clip_to_box(mask, box)

@@ -10,14 +10,11 @@ import typer
 from storage.errors import RunError
 from tools.audit.report import DEFAULT_SAMPLE, build_report
 from tools.errors import usage_errors
-from tools.progress import ProgressOpt
+from tools.progress import ProgressOpt, RunDirArg
 
 
 def audit(
-    out: Annotated[
-        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                            show_default=False)
-    ],
+    out: RunDirArg,
     output: Annotated[
         Path, typer.Option("-o", "--output", help="Report directory to write.", show_default=False)
     ],

@@ -30,7 +30,7 @@ from storage.atomic import atomic_write_text
 from storage.errors import RunError
 from storage.fs import is_uri
 from storage.run_folder import read_records
-from tools.progress import ProgressOpt
+from tools.progress import ProgressOpt, RunDirArg
 
 COLUMNS = [
     "item_id",
@@ -356,10 +356,7 @@ def export_coco(
 
 
 def coco(
-    out: Annotated[
-        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                            show_default=False)
-    ],
+    out: RunDirArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="COCO json to write.", show_default=False)],
     categories: Annotated[
         CategoryMode,

@@ -34,7 +34,7 @@ import typer
 from storage.atomic import atomic_folder, atomic_write
 from storage.errors import RunError
 from tools.export.graspnet import grasp_records, unique_files, write_index
-from tools.progress import ProgressOpt, progress_bar
+from tools.progress import ProgressOpt, RunDirArg, progress_bar
 
 FRANKA_GRIPPER_DEPTH = 0.1034  # Contact-GraspNet's distance from the gripper frame to the baseline (m)
 
@@ -118,10 +118,7 @@ def export_contact_graspnet(
 
 
 def contact_graspnet(
-    out: Annotated[
-        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                            show_default=False)
-    ],
+    out: RunDirArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     gripper_depth: Annotated[
         float, typer.Option("--gripper-depth", help="Gripper frame to fingertip baseline (m).")

@@ -26,7 +26,7 @@ from storage.atomic import atomic_folder, atomic_write
 from storage.errors import RunError
 from storage.paths import check_plan, record_path
 from storage.run_folder import read_records
-from tools.progress import ProgressOpt, progress_bar
+from tools.progress import ProgressOpt, RunDirArg, progress_bar
 
 COLUMNS = ["item_id", "task", "status", "object_label", "grasps", "grasp_frame", "world_from_camera"]
 MU_GRID = np.round(np.arange(1, 11) / 10.0, 1)
@@ -120,10 +120,7 @@ def export_graspnet(
 
 
 def graspnet(
-    out: Annotated[
-        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                            show_default=False)
-    ],
+    out: RunDirArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     score: Annotated[
         ScoreMode,

@@ -29,7 +29,7 @@ from storage.errors import InputError, RunError
 from storage.fs import is_uri
 from storage.run_folder import read_records
 from tools.export.label_studio_brush import encode
-from tools.progress import ProgressOpt
+from tools.progress import ProgressOpt, RunDirArg
 
 COLUMNS = [
     "item_id",
@@ -221,10 +221,7 @@ def export_label_studio(
 
 
 def label_studio(
-    out: Annotated[
-        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                            show_default=False)
-    ],
+    out: RunDirArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     status: Annotated[
         list[str] | None, typer.Option("--status", "-s", help="Only records with this status (repeatable).")

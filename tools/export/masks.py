@@ -26,7 +26,7 @@ from storage.atomic import atomic_folder, atomic_write_bytes, atomic_write_text
 from storage.errors import RunError
 from storage.paths import check_plan, prediction_relpath
 from storage.run_folder import read_records
-from tools.progress import ProgressOpt
+from tools.progress import ProgressOpt, RunDirArg
 
 COLUMNS = ["item_id", "task", "status", "mask", "split"]
 OWN_FILES = ("index.jsonl",)
@@ -69,10 +69,7 @@ def export_masks(
 
 
 def masks(
-    out: Annotated[
-        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                            show_default=False)
-    ],
+    out: RunDirArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     split: Annotated[
         list[str] | None, typer.Option("--split", help="Only records of this split (repeatable).")

@@ -37,7 +37,7 @@ from storage.errors import InputError, RunError
 from storage.paths import check_plan, safe_component
 from storage.run_folder import load_run_json, read_records
 from tools.export.yolo import image_name
-from tools.progress import ProgressOpt
+from tools.progress import ProgressOpt, RunDirArg
 
 COLUMNS = ["item_id", "task", "status", "grasps", "rgb_path", "depth_path", "intrinsics", "split"]
 DEFAULT_FINGER_WIDTH = 0.01  # m, the planner's default
@@ -210,8 +210,6 @@ def export_jacquard(
     return {"images": len(entries), "rectangles": n_rect}
 
 
-OutArg = Annotated[str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                                      show_default=False)]
 OutputOpt = Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)]
 TaskOpt = Annotated[list[str] | None, typer.Option("--task", help="Only records of this task (repeatable).")]
 FingerOpt = Annotated[
@@ -221,7 +219,8 @@ FingerOpt = Annotated[
 
 
 def cornell(
-    out: OutArg, output: OutputOpt, task: TaskOpt = None, finger_width: FingerOpt = None, progress: ProgressOpt = True
+    out: RunDirArg, output: OutputOpt, task: TaskOpt = None, finger_width: FingerOpt = None,
+    progress: ProgressOpt = True,
 ) -> None:
     """Export a run's grasps as Cornell grasp rectangles (pcdNNNNcpos.txt + r.png + d.tiff).
 
@@ -242,7 +241,7 @@ def cornell(
 
 
 def jacquard(
-    out: OutArg,
+    out: RunDirArg,
     output: OutputOpt,
     task: TaskOpt = None,
     finger_width: FingerOpt = None,

@@ -38,7 +38,7 @@ from storage.fs import is_uri, read_bytes, suffix
 from storage.paths import bounded, check_plan, safe_component
 from storage.run_folder import read_records
 from tools.export.coco import CategoryMode, category_ids
-from tools.progress import ProgressOpt
+from tools.progress import ProgressOpt, RunDirArg
 
 COLUMNS = ["item_id", "task", "status", "mask", "split", "source", "rgb_path"]
 IMAGE_SUFFIXES = {".bmp", ".dng", ".jpeg", ".jpg", ".mpo", ".png", ".tif", ".tiff", ".webp", ".pfm"}
@@ -156,10 +156,7 @@ def export_yolo_seg(
 
 
 def yolo_seg(
-    out: Annotated[
-        str, typer.Argument(help="The run directory (the -o of `oval label`): a path or an s3:// URI.",
-                            show_default=False)
-    ],
+    out: RunDirArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write.", show_default=False)],
     categories_file: Annotated[
         Path | None,

@@ -1,13 +1,15 @@
-"""The thin adapter that runs a plain stage as a Ray Data actor: Arrow batch in, Arrow batch out."""
+"""The thin adapter that runs a plain stage as a Ray Data actor: Arrow batch in, Arrow batch out; the first
+stage group takes the run's part files (pipeline/todo.py) instead, and reads them itself."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import pyarrow as pa
 
 from pipeline.records import finalize
+from pipeline.todo import PART_COLUMN, read_part
 from schemas.record import records_table
 from schemas.rle import forget_masks
 from stages.base import Stage
@@ -23,13 +25,14 @@ class StageActor:
     saves a round trip through the object store and lets them share the decoded-file cache.
     """
 
-    def __init__(self, builds: Sequence[Callable[[], Stage]], write_to: str | None = None):
+    def __init__(self, builds: Sequence[Callable[[], Stage]], write_to: str | None = None, batch_size: int = 64):
         opencv_threads_as_omp()
         # A backend that cannot be built or loaded (a missing checkpoint) is a usage error: kept and raised
         # from the first batch, so that it reaches the driver as the SpecError it is. Raised here, in the
         # actor's creation, Ray would report only the actor's death, with the cause as text.
         self.load_error: SpecError | None = None
         self.write_to = write_to  # the run's staging folder, when this is the last group: it writes its shards
+        self.batch_size = batch_size  # items a batch, when this group reads the part files
         self.stages: list[Stage] = []
         try:
             self.stages = [build() for build in builds]
@@ -38,7 +41,22 @@ class StageActor:
         except SpecError as exc:
             self.load_error = exc
 
-    def __call__(self, batch: pa.Table) -> pa.Table:
+    def __call__(self, batch: pa.Table) -> pa.Table | Iterator[pa.Table]:
+        """A batch of manifest rows or records -> its records (or, for the last group, its shard's name and
+        count). A batch of part paths -> a generator of those, a batch of `batch_size` rows at a time:
+        the first group reads its parts itself, so the manifest rows never pass through the object store
+        and no worker of its own reads them."""
+        if PART_COLUMN in batch.column_names:
+            return self._parts(batch.column(PART_COLUMN).to_pylist())
+        return self.process(batch)
+
+    def _parts(self, paths: list[str]) -> Iterator[pa.Table]:
+        for path in paths:
+            rows = read_part(path)
+            for start in range(0, len(rows), self.batch_size):
+                yield self.process(rows.slice(start, self.batch_size))
+
+    def process(self, batch: pa.Table) -> pa.Table:
         if self.load_error is not None:
             raise self.load_error
         # The decode cache holds this batch's files, and the mask hand-off (schemas/rle.py) its masks: made

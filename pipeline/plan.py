@@ -1,5 +1,6 @@
-"""The Ray Data plan: the run's part files (pipeline/todo.py) -> one actor pool per stage group, the last of
-which writes each batch's shard -> (shard name, record count) rows for the driver's progress bar."""
+"""The Ray Data plan: the run's part files (pipeline/todo.py) -> one actor pool per stage group (the first
+reads the parts, the last writes each batch's shard) -> (shard name, record count) rows for the driver's
+progress bar."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import ray
 from pipeline.actors import named_actor_class
 from pipeline.build import build_stage, section_of, stage_names
 from pipeline.config import RunConfig
-from pipeline.todo import Todo, read_part
+from pipeline.todo import PART_COLUMN, Todo
 from stages.base import Resources
 from stages.ground.base import Grounder
 
@@ -56,11 +57,10 @@ def build_dataset(
     # A stage's own exception (a SpecError from a backend that cannot load) reaches the driver as itself,
     # not as Ray Data's UserCodeException that has lost it.
     ray.data.DataContext.get_current().raise_original_map_exception = True
-    # One block per part file, read by a worker; the driver holds only the part paths. The reader reserves
-    # no CPU (the stage actors hold them; reading a part takes milliseconds) and runs one task at a time:
-    # unbounded, a 0-CPU task would start a worker process per part at once.
-    ds = ray.data.from_items([{"part": p} for p in todo.parts], override_num_blocks=len(todo.parts))
-    ds = ds.map_batches(read_part, batch_format="numpy", batch_size=None, num_cpus=0, concurrency=1)
+    # One block per part path: the driver holds only the paths. The first stage group's actors read the
+    # parts themselves (pipeline/actors.py), a batch of the group's batch size at a time; a separate read task
+    # would cost a worker process and a pass of every manifest row through the object store.
+    ds = ray.data.from_items([{PART_COLUMN: p} for p in todo.parts], override_num_blocks=len(todo.parts))
     own_batch = frozenset(n for n in stage_names(config) if "batch_size" in section_of(config, n).options)
     groups = stage_groups(stage_names(config), resources, config.run.fuse_cpu_stages, own_batch)
     for i, group in enumerate(groups):
@@ -68,9 +68,10 @@ def build_dataset(
         writes = str(staging) if i == len(groups) - 1 else None  # the last group writes the shards
         ds = ds.map_batches(
             named_actor_class(group),
-            fn_constructor_args=([partial(build_stage, name, config, out, grounder) for name in group], writes),
+            fn_constructor_args=([partial(build_stage, name, config, out, grounder) for name in group], writes,
+                                 res.batch_size),
             batch_format="pyarrow",
-            batch_size=res.batch_size,
+            batch_size=None if i == 0 else res.batch_size,  # the first group: one part path a call
             compute=ray.data.ActorPoolStrategy(min_size=1, max_size=config.run.workers),
             num_cpus=res.num_cpus,
             num_gpus=res.num_gpus,

@@ -24,6 +24,7 @@ from storage.keys import KeySet, key_digests
 from storage.objects import ObjectPath, write_whole
 from storage.run_folder import RunFolder, open_bounded, remove_tree
 
+PART_COLUMN = "todo_part_path"  # the plan's input rows: one part file's path each (no record or manifest column)
 SCAN_ROWS = 4096  # manifest rows per batch the driver reads
 MAX_PART_ROWS = 4096
 BLOCKS_PER_WORKER = 8  # parts per worker at least, so that every actor has work while the others do
@@ -118,12 +119,8 @@ def write_todo(out: str | Path, manifest: str | Path, rows: int, done: KeySet, b
     return Todo(parts=parts, items=items, tasks=tasks)
 
 
-def read_part(batch: dict) -> pa.Table:
-    """Ray Data: a block of part paths -> their manifest rows (run by a worker, not the driver)."""
-    return pa.concat_tables([_read_part_file(str(p)) for p in batch["part"]])
-
-
-def _read_part_file(path: str) -> pa.Table:
+def read_part(path: str) -> pa.Table:
+    """A part file's manifest rows (read by the stage actor that labels them, not the driver)."""
     if not is_uri(path):
         return pq.read_table(path)
     with open_bounded(ObjectPath(path), "todo part") as fh:  # over MAX_SHARD_BYTES: refused unread

@@ -142,7 +142,7 @@ def test_todo_parts_are_objects_the_workers_read_back(out, tmp_path):
     _, manifest = make_umd(tmp_path, scenes=2, seed=1)
     todo = write_todo(ObjectPath(out), manifest, rows=100, done=KeySet(), batch_size=2, workers=1)
     assert todo.parts and all(p.startswith(f"{out}/.todo/part-") for p in todo.parts)
-    table = read_part({"part": todo.parts})
+    table = pa.concat_tables([read_part(p) for p in todo.parts])
     assert table.num_rows == todo.items > 0
     clear_todo(out)
     assert not RunFolder(out).todo.exists()
@@ -213,7 +213,7 @@ def test_a_todo_part_object_over_the_bound_is_refused_unread(out, tmp_path, monk
     size = ObjectPath(todo.parts[0]).size()
     monkeypatch.setattr(run_folder, "MAX_SHARD_BYTES", size - 1)
     with pytest.raises(RunError, match=f"todo part {todo.parts[0]}: {size} bytes, over the limit of {size - 1}"):
-        read_part({"part": todo.parts})
+        read_part(todo.parts[0])
     monkeypatch.setattr(run_folder, "MAX_SHARD_BYTES", size)
-    assert read_part({"part": todo.parts}).num_rows == todo.items
+    assert sum(read_part(p).num_rows for p in todo.parts) == todo.items
     clear_todo(out)

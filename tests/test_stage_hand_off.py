@@ -11,18 +11,22 @@ from functools import partial
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from manifests.io import read_manifest
 from pipeline.actors import named_actor_class
 from pipeline.build import build_stage, stage_names
 from pipeline.config import load_config
+from pipeline.todo import PART_COLUMN, write_todo
+from schemas.record import RECORD_SCHEMA
 from schemas.rle import decode_mask, encode_mask, forget_masks, mask_bounds
 from stages.base import plain_copy
 from stages.quality.score import box_area, components, read_signals, rle_window
 from stages.segment.base import box_mask, cleared_outside, clip_to_box, within_box
 from storage import datafiles
 from storage.errors import InputError
+from storage.keys import KeySet
 from tests.helpers.umd_data import make_umd
 
 
@@ -59,6 +63,29 @@ def test_fused_stages_make_the_records_that_separate_actors_make(corpus, tmp_pat
     assert len(fused) == tasks and set(fused.column("status").to_pylist()) == {"pending"}
     assert fused.column("quality").null_count == 0 and fused.column("object_mask").null_count == 0
     assert _without_timing(fused) == _without_timing(table)
+
+
+def test_the_first_group_reads_its_part_files_a_batch_at_a_time(corpus, tmp_path):
+    """The plan hands the first stage group part paths (pipeline/plan.py): its actor reads each part and
+    labels it `batch_size` rows at a time, and those batches make the records that labelling the rows
+    themselves makes."""
+    _, manifest = corpus
+    config = load_config(overrides={"grasp": {"backend": "none"}})
+    names = stage_names(config)
+    todo = write_todo(tmp_path / "out", _written_manifest(manifest, tmp_path), rows=len(manifest), done=KeySet(),
+                      batch_size=8, workers=1)
+    assert len(todo.parts) == 1 and len(manifest) > 4  # one part of 6 rows, read in batches of 4 and 2
+    actor = _actor(config, tmp_path, names, batch_size=4)
+    batches = list(actor(pa.table({PART_COLUMN: todo.parts})))
+    assert [len(set(b.column("item_id").to_pylist())) for b in batches] == [4, len(manifest) - 4]
+    assert _without_timing(pa.concat_tables(batches)) == _without_timing(_actor(config, tmp_path, names)(manifest))
+    assert PART_COLUMN not in RECORD_SCHEMA.names and PART_COLUMN not in manifest.column_names
+
+
+def _written_manifest(table: pa.Table, folder) -> str:
+    path = folder / "manifest.parquet"
+    pq.write_table(table, path)
+    return str(path)
 
 
 def test_an_actor_decodes_and_locates_each_file_once_a_batch_and_keeps_none_after(corpus, tmp_path, monkeypatch):

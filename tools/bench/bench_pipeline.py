@@ -110,6 +110,11 @@ def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
         "peak_driver_mib": round(mem.peak_driver / 2**20, 1),
         "by_status": run["records"]["by_status"],
         "stage_mean_ms": {k: v["mean_ms"] for k, v in run["records"]["stage_time"].items()},
+        # The stages' own time (the records' stage_ms) against the actors' share of the run's wall: what is
+        # left is Ray's and the actor adapter's (batches to rows and back, the shard written, the hand-offs).
+        "stage_s": round(sum(v["total_s"] for v in run["records"]["stage_time"].values()), 2),
+        "stage_share_of_workers_wall": round(sum(v["total_s"] for v in run["records"]["stage_time"].values())
+                                             / (workers * run["this_run"]["wall_s"]), 3),
     }
 
 
@@ -230,6 +235,8 @@ def main() -> None:
     print("1-minute load average before / after each size's oval label: "
           + " / ".join(f"{n}: {r['load_avg_1min']}" for n, r in results.items()))
     print(f"Ray start-up (s): {row('ray_startup_s', '.1f')}")
+    print(f"the stages' own time (records' stage_ms) as a share of {args.workers} workers x the run's wall: "
+          f"{row('stage_share_of_workers_wall', '.2f')}")
     for key, what in (("peak_tree_mib", "process tree"), ("peak_driver_mib", "driver")):
         print(f"peak memory, {what} (MiB): {row(key, '.0f')}  (largest / smallest = {large[key] / small[key]:.2f})")
 

@@ -139,3 +139,24 @@ def test_a_second_run_on_the_same_out_is_refused_while_one_writes(corpus, labell
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         with pytest.raises(RunError, match="another `oval label` is writing"):
             label(manifest, out, load_config(None, OFFLINE), resume=True)
+
+
+def test_stage_groups_in_their_own_actor_pools_make_the_same_records(corpus, labelled, ray_local, tmp_path):
+    """A section with its own batch_size gets its own actor pool (pipeline/plan.py:stage_groups): the first
+    group reads the part files and hands records on, the second writes the shards; the records are those
+    of the one-group run."""
+    from pipeline.build import validate_backends
+    from pipeline.plan import stage_groups
+
+    _, manifest = corpus
+    config = load_config(None, {**OFFLINE, "segmenter": {"backend": "gt", "batch_size": 3}})
+    names = ["detect", "ground", "segment", "quality"]
+    assert stage_groups(names, validate_backends(config, tmp_path), True, frozenset({"segment"})) == [
+        ["detect", "ground"], ["segment", "quality"]]
+    label(manifest, tmp_path / "out", config)
+
+    def records(out):
+        table = read_records(out).drop_columns(["stage_ms", "backend_info"])
+        return sorted(table.to_pylist(), key=lambda r: (r["item_id"], r["task"]))
+
+    assert records(tmp_path / "out") == records(labelled[0])

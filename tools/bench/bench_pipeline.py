@@ -99,6 +99,7 @@ def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
     if proc.returncode not in (0, 1):
         raise SystemExit(f"oval label failed ({proc.returncode}):\n{stderr[-3000:]}")
     run = json.loads((out / "run.json").read_text())
+    stage_s = sum(v["total_s"] for v in run["records"]["stage_time"].values())
     return {
         "items": run["this_run"]["items_processed"],
         "records": run["this_run"]["records_written"],
@@ -112,9 +113,8 @@ def run_once(manifest: Path, out: Path, workers: int, grasp: str) -> dict:
         "stage_mean_ms": {k: v["mean_ms"] for k, v in run["records"]["stage_time"].items()},
         # The stages' own time (the records' stage_ms) against the actors' share of the run's wall: what is
         # left is Ray's and the actor adapter's (batches to rows and back, the shard written, the hand-offs).
-        "stage_s": round(sum(v["total_s"] for v in run["records"]["stage_time"].values()), 2),
-        "stage_share_of_workers_wall": round(sum(v["total_s"] for v in run["records"]["stage_time"].values())
-                                             / (workers * run["this_run"]["wall_s"]), 3),
+        "stage_s": round(stage_s, 2),
+        "stage_share_of_workers_wall": round(stage_s / (workers * run["this_run"]["wall_s"]), 3),
     }
 
 

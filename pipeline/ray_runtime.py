@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,47 @@ LOOPBACK_ENV = {
     "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # node IP 127.0.0.1, listen on loopback only
     "RAY_USAGE_STATS_ENABLED": "0",
 }
+
+
+# glibc's malloc in Ray's worker processes (see connect; a value already in the driver's environment wins).
+# Ray Data runs an actor's batches in a thread of the worker, not its main thread, and glibc gives such a
+# thread a malloc arena of its own. With one arena and these thresholds, SAM ViT-B inside `oval label` went
+# from 0.87 to 0.98 of the bare model with one torch thread, 0.86 to 0.89-0.92 with two (docs/vision.md;
+# a first probe had the encoder 20-25 % slower in a second thread of one process, which
+# tools/bench/bench_malloc_arena.py did not reproduce later). One arena alone gives the main arena's habits:
+# its heap's free top is handed back to the kernel whenever it passes a threshold that glibc moves with
+# each large free, so a stage batch's images and masks come back as fresh pages next batch (~500 minor
+# faults an item for the gt stages). The fixed thresholds keep up to 256 MiB of freed heap for the next
+# batch and put every block under 32 MiB (glibc's largest threshold) in the heap; larger blocks are still
+# mapped and unmapped each time.
+WORKER_MALLOC_ENV = {
+    "MALLOC_ARENA_MAX": "1",
+    "MALLOC_MMAP_THRESHOLD_": str(32 << 20),
+    "MALLOC_TRIM_THRESHOLD_": str(256 << 20),
+}
+
+
+def worker_env() -> dict[str, str]:
+    """The environment variables every Ray worker of a run gets (WORKER_MALLOC_ENV, the driver's values first)."""
+    return {key: os.environ.get(key, value) for key, value in WORKER_MALLOC_ENV.items()}
+
+
+@contextmanager
+def node_environment(env: dict[str, str]) -> Iterator[None]:
+    """`env` in os.environ while a local Ray starts, so that its node processes inherit it and hand it to the
+    workers they start (those started ahead, too, which a job's runtime_env would bypass: measured, a
+    2,000-item run took 1.3-1.6 s longer with the settings as a runtime_env); the driver's environment after
+    is as it was before."""
+    before = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for key, value in before.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def loopback_env() -> None:
@@ -53,7 +96,8 @@ def connect(address: str = "", num_cpus: int | None = None) -> float:
     address = address or os.environ.get("RAY_ADDRESS", "")
     common = {"include_dashboard": False, "log_to_driver": False, "logging_level": "WARNING"}
     if address:
-        ray.init(address=address, **common)
+        # The cluster's workers are started by its own nodes: the settings go with the job.
+        ray.init(address=address, runtime_env={"env_vars": worker_env()}, **common)
     else:
         from ray._private import ray_constants
 
@@ -63,7 +107,8 @@ def connect(address: str = "", num_cpus: int | None = None) -> float:
                 "on every interface: import pipeline (or set the variable) before importing ray"
             )
         cpus = max(num_cpus or 0, os.cpu_count() or 1)
-        ray.init(num_cpus=cpus, **common)
+        with node_environment(worker_env()):
+            ray.init(num_cpus=cpus, **common)
         ip = ray.util.get_node_ip_address()
         if not ip.startswith("127."):
             ray.shutdown()

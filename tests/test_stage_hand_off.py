@@ -23,7 +23,7 @@ from schemas.record import RECORD_SCHEMA
 from schemas.rle import decode_mask, encode_mask, forget_masks, mask_bounds
 from stages.base import plain_copy
 from stages.quality.score import box_area, components, read_signals, rle_window
-from stages.segment.base import box_mask, cleared_outside, clip_to_box, within_box
+from stages.segment.base import any_in_box, box_mask, cleared_outside, clip_to_box, within_box
 from storage import datafiles
 from storage.errors import InputError
 from storage.keys import KeySet
@@ -154,16 +154,22 @@ def _random_masks(rng, n=300):
 
 def test_within_box_is_clip_to_box_and_copies_only_what_it_must():
     rng = np.random.default_rng(0)
-    kept = 0
+    kept = empty = 0
     for (mask, _, _), box in _random_masks(rng):
         got, want = within_box(mask, box), clip_to_box(mask, box)
+        assert any_in_box(want, box) == bool(want.any())
+        if not want.any():
+            assert got is None  # nothing inside the box: no mask, and the caller need not look again
+            empty += 1
+            continue
         assert got.dtype == bool and np.array_equal(got, want)
         if got is mask:
             kept += 1
             assert np.array_equal(mask, want)  # only a mask already inside its box is passed on as it is
-    assert kept > 0
+    assert kept > 0 and empty > 0
     soft = np.full((4, 4), 0.9, np.float32)  # not a bool mask: always clipped into a new bool array
     assert within_box(soft, (0, 0, 4, 4)).dtype == bool
+    assert within_box(soft, (5, 5, 9, 9)) is None  # a box outside the image holds nothing
 
 
 def test_cleared_outside_is_clip_to_box_in_place():

@@ -86,14 +86,23 @@ def cleared_outside(mask: np.ndarray, box: tuple[float, float, float, float]) ->
     return mask
 
 
-def within_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
-    """`clip_to_box(mask, box)`, except that a bool mask with no pixel outside the box (a segmenter that
-    clips its own masks) is returned as it is, not copied."""
-    if mask.dtype == np.bool_ and mask.ndim == 2:
-        x0, y0, x1, y1 = box_pixels(mask.shape, box)
-        if np.count_nonzero(mask) == np.count_nonzero(mask[y0:y1, x0:x1]):
-            return mask
+def within_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray | None:
+    """`clip_to_box(mask, box)`, or None when no pixel of the mask is inside the box. A bool mask with no
+    pixel outside the box (every built-in segmenter clips its own masks) is returned as it is, not copied.
+    The caller need not look at the whole mask again to know it is not empty."""
+    x0, y0, x1, y1 = box_pixels(mask.shape, box)
+    inside = np.count_nonzero(mask[y0:y1, x0:x1]) if x0 < x1 and y0 < y1 else 0
+    if not inside:
+        return None
+    if mask.dtype == np.bool_ and mask.ndim == 2 and np.count_nonzero(mask) == inside:
+        return mask
     return clip_to_box(mask, box)
+
+
+def any_in_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> bool:
+    """`mask.any()` for a mask with no pixel outside the box, read from the box's window only."""
+    x0, y0, x1, y1 = box_pixels(mask.shape, box)
+    return x0 < x1 and y0 < y1 and bool(mask[y0:y1, x0:x1].any())
 
 
 class Segmenter(Protocol):

@@ -9,7 +9,7 @@ from typing import Any
 
 from schemas.vocab import UMD_AFFORDANCE_IDS
 from stages.base import Resources
-from stages.segment.base import SEGMENTERS, PartMask, PartRequest, box_mask, cleared_outside
+from stages.segment.base import SEGMENTERS, PartMask, PartRequest, any_in_box, box_mask, cleared_outside
 from storage.datafiles import load_label
 from storage.errors import InputError, SpecError
 
@@ -33,7 +33,8 @@ class GroundTruthSegmenter:
             label = load_label(path, req.image.shape[:2], copy=False)  # only read
             if req.whole_object:
                 mask = cleared_outside(label > 0, req.object_box)
-                out.append(PartMask(mask if mask.any() else box_mask(label.shape, req.object_box), 1.0))
+                has_pixels = any_in_box(mask, req.object_box)
+                out.append(PartMask(mask if has_pixels else box_mask(label.shape, req.object_box), 1.0))
                 continue
             if str(path).endswith(".mat"):
                 if req.task not in UMD_AFFORDANCE_IDS:
@@ -42,7 +43,7 @@ class GroundTruthSegmenter:
             else:
                 mask = label > 0
             mask = cleared_outside(mask, req.object_box)  # a new array: cleared in place
-            out.append(PartMask(mask, 1.0) if mask.any() else None)
+            out.append(PartMask(mask, 1.0) if any_in_box(mask, req.object_box) else None)
         return out
 
     def info(self) -> dict[str, Any]:

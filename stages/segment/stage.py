@@ -132,7 +132,7 @@ class SegmentStage(Stage):
                                         group[0].row["task"], group[0].row))
         for req, res, group in zip(requests, self.segmenter.segment(requests), keys.values(), strict=True):
             mask = None if res is None else within_box(res.mask, req.object_box)
-            if mask is None or not mask.any():
+            if mask is None:
                 continue
             rle = encode_mask(mask, keep=True)  # the quality stage reads it back (schemas/rle.py)
             for s in group:
@@ -172,15 +172,15 @@ class SegmentStage(Stage):
                 requests.append(PartRequest(images[path], obj, name, tuple(s.row["object_box"]), s.row["task"], s.row))
             results = self.segmenter.segment(requests)
             for s, req, res in zip(active, requests, results, strict=True):
-                mask = None if res is None else within_box(res.mask, req.object_box)
-                whole = self._is_whole(s, mask) if mask is not None and mask.any() else None
+                mask = None if res is None else within_box(res.mask, req.object_box)  # None: empty
+                whole = self._is_whole(s, mask) if mask is not None else None
                 if whole is not None:
                     if s.whole is None:
                         s.whole = (req.part_name, s.reason, s.round, mask, float(res.score))
                     s.row["part_reasons"][-1] = f"whole object (IoU {whole:.2f} with the object mask)"
                     if not s.queue:
                         self._next_round(s)
-                elif mask is not None and mask.any():
+                elif mask is not None:
                     row = s.row
                     row["part"], row["part_reason"], row["part_round"] = req.part_name, s.reason, s.round
                     row["mask"], row["mask_score"] = encode_mask(mask, keep=True), float(res.score)

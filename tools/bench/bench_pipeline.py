@@ -7,13 +7,14 @@ manifest reuses a set of synthesized frames (more than a batch holds) under dist
 per-item work is real and the corpus size is what varies.
 
 Around each size, the same items' bare work runs with no Ray and no pipeline, in `--workers` plain
-processes on the same cores, with the stage actors' OpenCV threads (one each) and at the same priority as
-`oval label`'s workers: decode the rgb and label, check the depth header (decode the depth too
-when grasps are on), the gt box and masks, their RLE, and the grasp planner when it is on. `oval label`'s
-items/s is reported as a share of that (the physical limit of this machine for this work: the faster of a
-measure just before and one just after `oval label`), and as a
-share of the same work plus what else a record holds that costs compute (the object mask and its RLE,
-the quality signals and score: stages/segment, stages/quality), which `oval label` also does.
+processes on the same cores, with the stage actors' OpenCV threads (one each), their malloc settings
+(pipeline/ray_runtime.py:WORKER_MALLOC_ENV) and at the same priority as `oval label`'s workers: decode the
+rgb and label, check the depth header (decode the depth too when grasps are on), the gt box and masks,
+their RLE, and the grasp planner when it is on. `oval label`'s items/s is reported as a share of that (the
+physical limit of this machine for this work: the faster of a measure just before and one just after
+`oval label`), and as a share of the same work plus what else a record holds that costs compute (the
+object mask and its RLE, the quality signals and score: stages/segment, stages/quality), which `oval
+label` also does.
 
     .venv/bin/python tools/bench/bench_pipeline.py --sizes 2000 20000 --workers 2
 """
@@ -35,6 +36,7 @@ import pyarrow as pa
 
 from manifests.io import write_manifest
 from manifests.umd import build_umd_manifest
+from pipeline.ray_runtime import worker_env
 from tools.synth.umd import synth_umd
 
 
@@ -199,6 +201,9 @@ def main() -> None:
     ap.add_argument("--grasp", default="none", help="grasp backend (none = detect, ground, segment only)")
     ap.add_argument("--bare-items", type=int, default=4000, help="items the bare measure runs per size (at most)")
     args = ap.parse_args()
+    # The bare processes (spawned) and `oval label` (whose Ray workers get them anyway) allocate with the malloc
+    # settings of the run's workers: the two sides differ in Ray and the pipeline, not in the allocator.
+    os.environ.update(worker_env())
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
         tmp = Path(tmp)
         synth_umd(tmp / "umd", args.frames, 0)

@@ -59,6 +59,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from pipeline.ray_runtime import worker_env  # noqa: E402
 from stages.context import RunContext  # noqa: E402
 from stages.detect.base import DETECTORS, DetectRequest  # noqa: E402
 from stages.segment.base import OBJECT_PART, SEGMENTERS, PartRequest  # noqa: E402
@@ -267,9 +268,12 @@ def bare_in_subprocess(backend: str, spec: str, out: Path, args, part_detector: 
 
 
 def _same_env(args) -> dict[str, str]:
-    """Both sides: the worktree on the path, `--threads` torch threads, and normal priority (Ray starts its
-    workers at nice 15 unless RAY_worker_niceness says otherwise: on a busy machine that alone decides)."""
-    return {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": str(args.threads), "RAY_worker_niceness": "0"}
+    """Both sides: the worktree on the path, `--threads` torch threads, normal priority (Ray starts its
+    workers at nice 15 unless RAY_worker_niceness says otherwise: on a busy machine that alone decides), and
+    the malloc settings `oval label` gives its Ray workers (pipeline/ray_runtime.py:worker_env), so that the
+    bare process allocates as the stage actors do."""
+    return {**os.environ, **worker_env(), "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": str(args.threads),
+            "RAY_worker_niceness": "0"}
 
 
 def _sync(device: str) -> None:

@@ -160,9 +160,14 @@ def test_within_box_is_clip_to_box_and_copies_only_what_it_must():
         assert any_in_box(want, box) == bool(want.any())
         if not want.any():
             assert got is None  # nothing inside the box: no mask, and the caller need not look again
+            assert within_box(want, box, cleared=True) is None
             empty += 1
             continue
         assert got.dtype == bool and np.array_equal(got, want)
+        # The segmenter's word that it cleared the mask outside the box (PartMask.cleared): the same answer
+        # from the box's window alone.
+        told = within_box(want.copy(), box, cleared=True)
+        assert told is not None and np.array_equal(told, want)
         if got is mask:
             kept += 1
             assert np.array_equal(mask, want)  # only a mask already inside its box is passed on as it is
@@ -170,6 +175,28 @@ def test_within_box_is_clip_to_box_and_copies_only_what_it_must():
     soft = np.full((4, 4), 0.9, np.float32)  # not a bool mask: always clipped into a new bool array
     assert within_box(soft, (0, 0, 4, 4)).dtype == bool
     assert within_box(soft, (5, 5, 9, 9)) is None  # a box outside the image holds nothing
+
+
+def test_the_gt_segmenters_cleared_masks_have_nothing_outside_their_box(corpus):
+    """The gt segmenter says its masks are cleared outside the request's box (PartMask.cleared), so the
+    segment stage reads only the box's window of them: that must be true of every mask it gives."""
+    from stages.segment.base import OBJECT_PART, PartRequest
+    from stages.segment.gt import GroundTruthSegmenter
+
+    _, table = corpus
+    requests = []
+    for row in table.to_pylist():
+        label = datafiles.load_label(row["label_path"])
+        h, w = label.shape
+        for box in ((0.0, 0.0, w / 2, h / 2), (w / 3, h / 4, w - 2.5, h - 1.5), (-4.0, -4.0, w + 4.0, h + 4.0)):
+            image = np.zeros((h, w, 3), np.uint8)
+            for part in (OBJECT_PART, "handle"):
+                requests.append(PartRequest(image, "object", part, box, row["tasks"][0], row))
+    answers = GroundTruthSegmenter().segment(requests)
+    told = [(req, ans) for req, ans in zip(requests, answers, strict=True) if ans is not None]
+    assert len(told) > len(requests) // 2
+    for req, ans in told:
+        assert ans.cleared and np.array_equal(ans.mask, clip_to_box(ans.mask, req.object_box))
 
 
 def test_cleared_outside_is_clip_to_box_in_place():

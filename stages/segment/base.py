@@ -43,6 +43,10 @@ class PartRequest:
 class PartMask:
     mask: np.ndarray  # HxW bool, clipped to the object's box
     score: float
+    # True only when the segmenter itself cleared the mask outside the request's object_box (cleared_outside
+    # or clip_to_box with that box): the stage then reads the box's window only, not the whole image, to
+    # know the mask is not empty. A plugin that leaves it False loses nothing but that time.
+    cleared: bool = False
 
 
 def box_mask(shape: tuple[int, int], box: tuple[float, float, float, float]) -> np.ndarray:
@@ -86,11 +90,14 @@ def cleared_outside(mask: np.ndarray, box: tuple[float, float, float, float]) ->
     return mask
 
 
-def within_box(mask: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray | None:
+def within_box(mask: np.ndarray, box: tuple[float, float, float, float], cleared: bool = False) -> np.ndarray | None:
     """`clip_to_box(mask, box)`, or None when no pixel of the mask is inside the box. A bool mask with no
     pixel outside the box (every built-in segmenter clips its own masks) is returned as it is, not copied.
-    The caller need not look at the whole mask again to know it is not empty."""
+    The caller need not look at the whole mask again to know it is not empty. With `cleared` (the
+    segmenter's word that nothing is set outside the box: PartMask.cleared) only the box's window is read."""
     x0, y0, x1, y1 = box_pixels(mask.shape, box)
+    if cleared and mask.dtype == np.bool_ and mask.ndim == 2:
+        return mask if x0 < x1 and y0 < y1 and mask[y0:y1, x0:x1].any() else None
     inside = np.count_nonzero(mask[y0:y1, x0:x1]) if x0 < x1 and y0 < y1 else 0
     if not inside:
         return None

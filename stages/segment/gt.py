@@ -34,7 +34,7 @@ class GroundTruthSegmenter:
             if req.whole_object:
                 mask = cleared_outside(label > 0, req.object_box)
                 has_pixels = any_in_box(mask, req.object_box)
-                out.append(PartMask(mask if has_pixels else box_mask(label.shape, req.object_box), 1.0))
+                out.append(PartMask(mask if has_pixels else box_mask(label.shape, req.object_box), 1.0, cleared=True))
                 continue
             if str(path).endswith(".mat"):
                 if req.task not in UMD_AFFORDANCE_IDS:
@@ -43,7 +43,7 @@ class GroundTruthSegmenter:
             else:
                 mask = label > 0
             mask = cleared_outside(mask, req.object_box)  # a new array: cleared in place
-            out.append(PartMask(mask, 1.0) if any_in_box(mask, req.object_box) else None)
+            out.append(PartMask(mask, 1.0, cleared=True) if any_in_box(mask, req.object_box) else None)
         return out
 
     def info(self) -> dict[str, Any]:

@@ -131,7 +131,7 @@ class SegmentStage(Stage):
             requests.append(PartRequest(self._image(images, path), label or "", OBJECT_PART, box,
                                         group[0].row["task"], group[0].row))
         for req, res, group in zip(requests, self.segmenter.segment(requests), keys.values(), strict=True):
-            mask = None if res is None else within_box(res.mask, req.object_box)
+            mask = None if res is None else within_box(res.mask, req.object_box, res.cleared)
             if mask is None:
                 continue
             rle = encode_mask(mask, keep=True)  # the quality stage reads it back (schemas/rle.py)
@@ -172,7 +172,7 @@ class SegmentStage(Stage):
                 requests.append(PartRequest(images[path], obj, name, tuple(s.row["object_box"]), s.row["task"], s.row))
             results = self.segmenter.segment(requests)
             for s, req, res in zip(active, requests, results, strict=True):
-                mask = None if res is None else within_box(res.mask, req.object_box)  # None: empty
+                mask = None if res is None else within_box(res.mask, req.object_box, res.cleared)  # None: empty
                 whole = self._is_whole(s, mask) if mask is not None else None
                 if whole is not None:
                     if s.whole is None:

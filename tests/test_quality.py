@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -261,3 +262,13 @@ def test_components_count_8_connected_regions_and_the_largest_share():
     mask[4:6, 5:8] = True  # 6 px, apart
     mask[0, 7] = True  # 1 px, apart
     assert components(mask) == (3, 6 / 12)
+    mask[4:6, 5:8] = mask[0, 7] = False
+    assert components(mask) == (1, 1.0)  # one region holds every pixel (not counted)
+    rng = np.random.default_rng(5)
+    for _ in range(50):  # against the areas counted from OpenCV's own statistics
+        noisy = rng.random((12, 15)) < rng.uniform(0.05, 0.6)
+        if not noisy.any():
+            continue
+        n, _, stats, _ = cv2.connectedComponentsWithStats(noisy.astype(np.uint8), connectivity=8)
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        assert components(noisy) == (n - 1, float(areas.max()) / int(noisy.sum()))

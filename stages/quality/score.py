@@ -75,6 +75,8 @@ def components(mask: np.ndarray) -> tuple[int, float]:
     if total == 0:
         return 0, 0.0
     n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)  # areas counted below: no stats
+    if n == 2:  # one component (most masks): it holds every pixel, no need to count its area
+        return 1, 1.0
     areas = np.bincount(labels.ravel(), minlength=n)[1:]
     return int(n - 1), float(areas.max()) / total
 
@@ -125,13 +127,16 @@ def read_signals(
     cross_mask = cross_mask[win] if cross_mask is not None else None
     part_px = int(np.count_nonzero(mask))
     n, largest = components(mask)
-    inside = None
-    if object_mask is not None:
-        inside = float(np.count_nonzero(np.logical_and(mask, object_mask))) / part_px if part_px else 0.0
+    inside = object_iou = None
+    if object_mask is not None:  # one intersection for both: the union is the two areas less it (mask_iou)
+        overlap = int(np.count_nonzero(np.logical_and(mask, object_mask)))
+        union = part_px + int(np.count_nonzero(object_mask)) - overlap
+        inside = overlap / part_px if part_px else 0.0
+        object_iou = overlap / union if union else 0.0
     scores = list(grasp_scores or [])
     return Signals(
         detection_score=detection_score, mask_score=mask_score, part_px=part_px,
-        object_iou=mask_iou(mask, object_mask) if object_mask is not None else None,
+        object_iou=object_iou,
         inside_share=inside, box_share=part_px / box_px if box_px else None,
         components=n, largest_share=largest, part_round=max(int(part_round), 0),
         grasp_count=len(scores), best_grasp_score=max(scores) if scores else None,

@@ -11,6 +11,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 BENCHES = [
     ["bench_pipeline.py", "--sizes", "200", "2000"],
+    ["bench_stage_loop.py", "--items", "640", "--repeat", "1"],
     ["bench_grounding.py", "--items", "1000", "10000"],
     ["bench_grasp.py", "--scenes", "30", "--seed", "0"],
     ["bench_wfb.py", "--images", "60", "--frames", "0"],

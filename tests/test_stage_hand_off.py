@@ -199,6 +199,19 @@ def test_the_gt_segmenters_cleared_masks_have_nothing_outside_their_box(corpus):
         assert ans.cleared and np.array_equal(ans.mask, clip_to_box(ans.mask, req.object_box))
 
 
+def test_a_plugins_answer_without_cleared_is_checked_over_the_whole_mask():
+    from types import SimpleNamespace
+
+    from stages.segment.stage import _inside_box
+
+    mask = np.zeros((10, 12), bool)
+    mask[1:4, 1:4] = True  # inside the box
+    mask[8, 10] = True  # outside it: a plugin that did not clear its mask
+    got = _inside_box(SimpleNamespace(mask=mask, score=0.5), (0.0, 0.0, 6.0, 6.0))  # no `cleared` attribute
+    assert np.array_equal(got, clip_to_box(mask, (0.0, 0.0, 6.0, 6.0))) and not got[8, 10]
+    assert _inside_box(None, (0.0, 0.0, 6.0, 6.0)) is None
+
+
 def test_cleared_outside_is_clip_to_box_in_place():
     rng = np.random.default_rng(3)
     boxes = [(-5.0, -5.0, 100.0, 100.0), (2.5, 1.2, 7.7, 9.9), (30.0, 30.0, 40.0, 40.0), (5.0, 5.0, 5.0, 9.0)]

@@ -24,7 +24,7 @@ from schemas.status import Status
 from stages.base import Batch, Row, Stage
 from stages.ground.base import Grounder, GroundingError, PartChoice, check_mode, record_grounding_error
 from stages.ground.vision import part_questions
-from stages.segment.base import OBJECT_PART, PartRequest, Segmenter, mask_iou, within_box
+from stages.segment.base import OBJECT_PART, PartMask, PartRequest, Segmenter, mask_iou, within_box
 from storage.datafiles import load_rgb
 
 REPROMPT_MODES = ("full", "no_whole_object_check")  # the modes that re-prompt
@@ -40,6 +40,12 @@ class _PartSearch:
     done: bool = False
     object_mask: np.ndarray | None = None
     whole: tuple | None = None  # the first whole-object mask: (name, reason, round, mask, score)
+
+
+def _inside_box(res: PartMask | None, box: tuple[float, float, float, float]) -> np.ndarray | None:
+    """The answer's mask clipped to the object's box, or None for no answer or nothing inside the box. A
+    plugin's answer without a `cleared` attribute is checked as not cleared."""
+    return None if res is None else within_box(res.mask, box, getattr(res, "cleared", False))
 
 
 class SegmentStage(Stage):
@@ -131,7 +137,7 @@ class SegmentStage(Stage):
             requests.append(PartRequest(self._image(images, path), label or "", OBJECT_PART, box,
                                         group[0].row["task"], group[0].row))
         for req, res, group in zip(requests, self.segmenter.segment(requests), keys.values(), strict=True):
-            mask = None if res is None else within_box(res.mask, req.object_box, res.cleared)
+            mask = _inside_box(res, req.object_box)
             if mask is None:
                 continue
             rle = encode_mask(mask, keep=True)  # the quality stage reads it back (schemas/rle.py)
@@ -172,7 +178,7 @@ class SegmentStage(Stage):
                 requests.append(PartRequest(images[path], obj, name, tuple(s.row["object_box"]), s.row["task"], s.row))
             results = self.segmenter.segment(requests)
             for s, req, res in zip(active, requests, results, strict=True):
-                mask = None if res is None else within_box(res.mask, req.object_box, res.cleared)  # None: empty
+                mask = _inside_box(res, req.object_box)  # None: no mask, or nothing of it inside the box
                 whole = self._is_whole(s, mask) if mask is not None else None
                 if whole is not None:
                     if s.whole is None:

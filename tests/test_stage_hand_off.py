@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 from collections import Counter
 from functools import partial
+from types import SimpleNamespace
 
 import numpy as np
 import pyarrow as pa
@@ -23,7 +24,9 @@ from schemas.record import RECORD_SCHEMA
 from schemas.rle import decode_mask, encode_mask, forget_masks, mask_bounds
 from stages.base import plain_copy
 from stages.quality.score import box_area, components, read_signals, rle_window
-from stages.segment.base import any_in_box, box_mask, cleared_outside, clip_to_box, within_box
+from stages.segment.base import OBJECT_PART, PartRequest, any_in_box, box_mask, cleared_outside, clip_to_box, within_box
+from stages.segment.gt import GroundTruthSegmenter
+from stages.segment.stage import _inside_box
 from storage import datafiles
 from storage.errors import InputError
 from storage.keys import KeySet
@@ -180,9 +183,6 @@ def test_within_box_is_clip_to_box_and_copies_only_what_it_must():
 def test_the_gt_segmenters_cleared_masks_have_nothing_outside_their_box(corpus):
     """The gt segmenter says its masks are cleared outside the request's box (PartMask.cleared), so the
     segment stage reads only the box's window of them: that must be true of every mask it gives."""
-    from stages.segment.base import OBJECT_PART, PartRequest
-    from stages.segment.gt import GroundTruthSegmenter
-
     _, table = corpus
     requests = []
     for row in table.to_pylist():
@@ -200,10 +200,6 @@ def test_the_gt_segmenters_cleared_masks_have_nothing_outside_their_box(corpus):
 
 
 def test_a_plugins_answer_without_cleared_is_checked_over_the_whole_mask():
-    from types import SimpleNamespace
-
-    from stages.segment.stage import _inside_box
-
     mask = np.zeros((10, 12), bool)
     mask[1:4, 1:4] = True  # inside the box
     mask[8, 10] = True  # outside it: a plugin that did not clear its mask
